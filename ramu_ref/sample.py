@@ -1,0 +1,62 @@
+"""Sample estimator of distortion risk measures (theory.md section 1), for numpy and torch alike.
+
+With n equally likely samples sorted ascending, rho_g = sum_i w_i z_(i) with
+w_i = g((n - i + 1)/n) - g((n - i)/n). The weights depend only on (g, n): compute them once with
+`sample_weights` (numpy), then `sample_risk` applies them to any array-API array (numpy, torch on
+CPU or CUDA) without leaving the array's device, so the deep learner reuses this exact code.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from array_api_compat import array_namespace, device, is_numpy_array
+
+from .distortions import Distortion
+
+
+def sample_weights(distortion: Distortion, n: int) -> np.ndarray:
+    """Weights w: (n,) with rho_g = sum_i w_i z_(i) for ascending samples z_(1) <= ... <= z_(n).
+
+    Nonnegative, summing to one, nondecreasing in i when g is concave.
+    """
+    if not isinstance(distortion, Distortion):
+        raise ValueError(f"distortion must be a Distortion, got {distortion!r}")
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    levels = distortion._g_unchecked(np.arange(n, -1, -1, dtype=np.float64) / n)  # g(n/n) ... g(0/n)
+    return levels[:-1] - levels[1:]
+
+
+def sample_risk(samples, weights, axis: int = -1):
+    """rho_g from n equally likely samples along `axis`: sort ascending, then dot with `weights`.
+
+    Args:
+        samples: (..., n, ...) numpy array or torch tensor (any array-API array).
+        weights: (n,) from `sample_weights`, numpy or already in the samples' namespace/device.
+        axis: the sample axis.
+    Returns:
+        same namespace as `samples`, shape without `axis`.
+    """
+    xp = array_namespace(samples)
+    if is_numpy_array(samples) and not np.all(np.isfinite(samples)):
+        # Checked for numpy only: on torch it would force a host-device sync on every update.
+        raise ValueError("samples contains NaN or infinite entries")
+    ndim = len(samples.shape)
+    if not -ndim <= axis < ndim:
+        raise ValueError(f"axis {axis} is out of range for samples of shape {tuple(samples.shape)}")
+    n = samples.shape[axis]
+    if tuple(getattr(weights, "shape", np.shape(weights))) != (n,):
+        raise ValueError(
+            f"weights must have shape ({n},) to match samples along axis {axis}, "
+            f"got {tuple(getattr(weights, 'shape', np.shape(weights)))}"
+        )
+    w = xp.asarray(weights, dtype=samples.dtype, device=device(samples))
+    ordered = xp.sort(samples, axis=axis)
+    if axis % ndim != ndim - 1:
+        ordered = xp.moveaxis(ordered, axis, -1)
+    return xp.sum(ordered * w, axis=-1)
+
+
+def sample_risk_plus(samples, weights, axis: int = -1):
+    """rho+_g from samples of a reward: -sample_risk(-samples)."""
+    return -sample_risk(-samples, weights, axis)
