@@ -9,7 +9,7 @@ CPU or CUDA) without leaving the array's device, so the deep learner reuses this
 from __future__ import annotations
 
 import numpy as np
-from array_api_compat import array_namespace, device, is_numpy_array
+from array_api_compat import array_namespace, device, is_array_api_obj, is_numpy_array
 
 from .distortions import Distortion
 
@@ -37,6 +37,8 @@ def sample_risk(samples, weights, axis: int = -1):
     Returns:
         same namespace as `samples`, shape without `axis`.
     """
+    if not is_array_api_obj(samples):
+        samples = np.asarray(samples, dtype=np.float64)  # lists and scalars: treat as numpy
     xp = array_namespace(samples)
     if is_numpy_array(samples) and not np.all(np.isfinite(samples)):
         # Checked for numpy only: on torch it would force a host-device sync on every update.

@@ -68,13 +68,13 @@ def tabular_crpo(
     """Run tabular CRPO with exact RAMU policy evaluation.
 
     Args:
-        budget: B for J_{rho,c}. reward_distortion / cost_distortion: g for rho+ and rho.
+        budget: B for J_{rho,c} (inf: unconstrained, every step a reward step). reward_distortion / cost_distortion: g for rho+ and rho.
         iterations: CRPO iterations. lr: NPG step size. tol: evaluation accuracy.
         theta0: (S, A) initial logits (default zeros = the uniform policy).
     """
     budget = float(budget)
-    if not np.isfinite(budget):
-        raise ValueError(f"budget must be finite, got {budget}")
+    if np.isnan(budget):
+        raise ValueError("budget must be a number (use inf for an unconstrained run), got NaN")
     if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 1:
         raise ValueError(f"iterations must be a positive integer, got {iterations!r}")
     if not (np.isfinite(lr) and lr > 0):

@@ -1,0 +1,184 @@
+"""Tabular RAMU: contraction, fixed points vs direct solves, worst-case models, sparse = dense, CRPO, demos."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from strategies import concave_distortions, random_mdps
+
+import ramu_ref as rr
+from tabular.bellman import (
+    evaluate,
+    policy_values,
+    ramu_bellman,
+    ramu_bellman_optimal,
+    solve,
+    start_value,
+    value,
+)
+from tabular.crpo import softmax_policy, tabular_crpo
+from tabular.exact import evaluate_exact, start_value_exact
+from tabular.gridworld import slippery_gridworld
+from tabular.mdp import UncertainMDP
+from tabular.worst_case import worst_case_model
+
+KINDS = st.sampled_from(["cost", "reward"])
+
+
+@given(random_mdps(), concave_distortions, KINDS, st.booleans())
+def test_gamma_contraction(mdp_pi, g, kind, optimal):
+    mdp, pi, rng = mdp_pi
+    S, A = mdp.n_states, mdp.n_actions
+    Q1, Q2 = rng.normal(scale=5, size=(S, A)), rng.normal(scale=5, size=(S, A))
+    if optimal:
+        T1, T2 = ramu_bellman_optimal(mdp, Q1, g, kind), ramu_bellman_optimal(mdp, Q2, g, kind)
+    else:
+        T1, T2 = ramu_bellman(mdp, Q1, pi, g, kind), ramu_bellman(mdp, Q2, pi, g, kind)
+    assert np.abs(T1 - T2).max() <= mdp.gamma * np.abs(Q1 - Q2).max() + 1e-12
+
+
+@given(random_mdps(), KINDS)
+def test_risk_neutral_ramu_is_ordinary_evaluation_in_the_mean_model(mdp_pi, kind):
+    mdp, pi, _ = mdp_pi
+    mean_model = np.einsum("sak,ksat->sat", mdp.mu_sak, mdp.P)
+    Q_direct = evaluate_exact(mean_model, mdp.signal(kind), pi, mdp.gamma)
+    Q_vi = evaluate(mdp, pi, rr.expectation(), kind, tol=1e-10).Q
+    np.testing.assert_allclose(Q_vi, Q_direct, atol=1e-8)
+
+
+@given(random_mdps(), concave_distortions, KINDS)
+def test_evaluate_returns_the_fixed_point_within_tol(mdp_pi, g, kind):
+    mdp, pi, _ = mdp_pi
+    ev = evaluate(mdp, pi, g, kind, tol=1e-9)
+    # Fixed point check, and the worst-case mixture's direct solve pins the true fixed point.
+    assert np.abs(ramu_bellman(mdp, ev.Q, pi, g, kind) - ev.Q).max() <= 1e-9 * (1 - mdp.gamma) + 1e-12
+    Q_true = evaluate_exact(worst_case_model(mdp, pi, g, kind, Q=ev.Q).P, mdp.signal(kind), pi, mdp.gamma)
+    np.testing.assert_allclose(ev.Q, Q_true, atol=2e-9)
+
+
+def greedy_vertex(mu: np.ndarray, order: np.ndarray, g) -> np.ndarray:
+    """Vertex of core(g o mu) for an ordering of the models (written out here, independent of the library)."""
+    beta = np.zeros_like(mu)
+    taken = 0.0
+    for k in order:
+        beta[k] = float(g.g(min(taken + mu[k], 1.0))) - float(g.g(min(taken, 1.0)))
+        taken += mu[k]
+    return beta
+
+
+@settings(max_examples=40)
+@given(random_mdps(max_s=5), concave_distortions, KINDS)
+def test_worst_case_model_attains_and_dominates(mdp_pi, g, kind):
+    mdp, pi, rng = mdp_pi
+    J = value(mdp, pi, g, kind, tol=1e-11)
+    worst = worst_case_model(mdp, pi, g, kind)
+    assert start_value_exact(worst.P, mdp.signal(kind), pi, mdp.gamma, mdp.d0) == pytest.approx(J, abs=1e-8)
+    S, A, K = mdp.n_states, mdp.n_actions, mdp.n_models
+    for _ in range(5):
+        # A random member of U_{s,a} at every pair: a convex combination of random greedy vertices.
+        beta = np.empty((S, A, K))
+        for s in range(S):
+            for a in range(A):
+                verts = np.array([greedy_vertex(mdp.mu_sak[s, a], rng.permutation(K), g) for _ in range(3)])
+                beta[s, a] = rng.dirichlet(np.ones(3)) @ verts
+        assert rr.in_envelope(beta, mdp.mu_sak, g, atol=1e-9).all()
+        J_other = start_value_exact(
+            np.einsum("sak,ksat->sat", beta, mdp.P), mdp.signal(kind), pi, mdp.gamma, mdp.d0
+        )
+        if kind == "cost":
+            assert J_other <= J + 1e-8
+        else:
+            assert J_other >= J - 1e-8
+
+
+@given(random_mdps(), concave_distortions, KINDS)
+def test_sparse_models_match_dense(mdp_pi, g, kind):
+    mdp, pi, rng = mdp_pi
+    S, A = mdp.n_states, mdp.n_actions
+    sparse = UncertainMDP(
+        [sp.csr_array(P.reshape(S * A, S)) for P in mdp.P], mdp.mu, mdp.reward, mdp.cost, mdp.gamma, mdp.d0
+    )
+    Q = rng.normal(size=(S, A))
+    np.testing.assert_allclose(
+        ramu_bellman(sparse, Q, pi, g, kind), ramu_bellman(mdp, Q, pi, g, kind), atol=1e-12
+    )
+    np.testing.assert_allclose(
+        ramu_bellman_optimal(sparse, Q, g, kind), ramu_bellman_optimal(mdp, Q, g, kind), atol=1e-12
+    )
+    w_sparse, w_dense = worst_case_model(sparse, pi, g, kind), worst_case_model(mdp, pi, g, kind)
+    np.testing.assert_allclose(w_sparse.P.toarray().reshape(S, A, S), w_dense.P, atol=1e-10)
+
+
+@settings(max_examples=30)
+@given(random_mdps(max_s=4, max_a=2, max_gamma=0.9), concave_distortions, KINDS)
+def test_optimal_control_beats_every_deterministic_policy(mdp_pi, g, kind):
+    """Brute force: the optimal RAMU value dominates each of the A^S deterministic policies' values."""
+    mdp, _, _ = mdp_pi
+    S, A = mdp.n_states, mdp.n_actions
+    V_opt = solve(mdp, g, kind, tol=1e-10).Q
+    best = V_opt.max(axis=1) if kind == "reward" else V_opt.min(axis=1)
+    for actions in np.ndindex(*([A] * S)):
+        pi = np.eye(A)[list(actions)]
+        V = policy_values(evaluate(mdp, pi, g, kind, tol=1e-10).Q, pi)
+        assert np.all(V <= best + 1e-7) if kind == "reward" else np.all(V >= best - 1e-7)
+
+
+def test_zero_discount_is_one_step_risk():
+    rng = np.random.default_rng(3)
+    K, S, A = 3, 4, 2
+    P = rng.dirichlet(np.ones(S), size=(K, S, A))
+    mdp = UncertainMDP(
+        P, rng.dirichlet(np.ones(K)), rng.random((S, A)), rng.random((S, A)), 0.0, np.ones(S) / S
+    )
+    ev = evaluate(mdp, np.full((S, A), 1 / A), rr.wang(1.0), "cost")
+    assert ev.iterations == 1
+    np.testing.assert_array_equal(ev.Q, mdp.cost)
+
+
+def test_tabular_crpo_meets_budget_and_switches_at_the_budget():
+    mdp = slippery_gridworld((0.05, 0.15, 0.25))
+    g = rr.wang(0.75)
+    budget = 0.5
+    uniform = np.full((mdp.n_states, mdp.n_actions), 0.25)
+    unconstrained = tabular_crpo(mdp, np.inf, g, g, iterations=60, lr=0.5).policy
+    # The budget binds: the reward-greedy policy violates it.
+    assert value(mdp, unconstrained, g, "cost") > budget
+    res = tabular_crpo(mdp, budget, g, g, iterations=120, lr=0.5)
+    assert res.feasible
+    # Robust feasibility, checked by direct solves in the worst-case mixture and every training model.
+    worst = worst_case_model(mdp, res.policy, g, "cost")
+    assert start_value_exact(worst.P, mdp.cost, res.policy, mdp.gamma, mdp.d0) <= budget + 1e-8
+    for k in range(mdp.n_models):
+        assert start_value_exact(mdp.model(k), mdp.cost, res.policy, mdp.gamma, mdp.d0) <= 0.8
+    assert value(mdp, res.policy, g, "reward") > value(mdp, uniform, g, "reward") + 1.0
+    # CRPO's branch: a cost step exactly at the iterations whose cost estimate exceeded the budget.
+    np.testing.assert_array_equal(res.trace.cost_step, res.trace.cost > budget)
+    assert 0 < res.trace.cost_step.sum() < len(res.trace.cost_step)
+
+
+def test_softmax_policy_rows_are_distributions():
+    pi = softmax_policy(np.array([[1000.0, 0.0], [0.0, 0.0]]))
+    np.testing.assert_allclose(pi, [[1.0, 0.0], [0.5, 0.5]])
+
+
+def test_start_value_is_d0_weighted():
+    mdp = slippery_gridworld((0.1, 0.2))
+    pi = np.full((mdp.n_states, mdp.n_actions), 0.25)
+    Q = np.arange(mdp.n_states * 4, dtype=float).reshape(-1, 4)
+    start = int(np.argmax(mdp.d0))
+    assert start_value(mdp, Q, pi) == pytest.approx(Q[start].mean())
+
+
+def test_demos_write_tables_and_figures(tmp_path, capsys):
+    from tabular.demos import main
+
+    assert main(["all", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "wang 0.75" in out and "within bound" in out and "feasible=True" in out
+    assert "NO" not in out.split("within bound")[1].split("Tabular CRPO")[0]
+    for name in ("gridworld.png", "convergence.png", "crpo.png"):
+        data = (tmp_path / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
