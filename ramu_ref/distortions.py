@@ -33,6 +33,8 @@ class Distortion:
     params: tuple[tuple[str, float], ...]
     fn: Callable[[np.ndarray], np.ndarray] = field(repr=False, compare=False)
     is_concave: bool
+    # Built-ins are equal when name and parameters are; a user-supplied g is equal only to itself.
+    identity: object = field(default=None, repr=False)
 
     def g(self, u: np.ndarray | float) -> np.ndarray:
         """Evaluate g elementwise; u must lie in [0, 1]."""
@@ -123,7 +125,7 @@ def distortion(g: Callable[[np.ndarray], np.ndarray], name: str, atol: float = 1
         raise ValueError("g must be nondecreasing on [0, 1]")
     slopes = np.diff(vals) / np.diff(_CHECK_GRID)
     concave = bool(np.all(np.diff(slopes) <= atol / (_CHECK_GRID[1] - _CHECK_GRID[0]) + 1e-9))
-    return Distortion(name, (), g, concave)
+    return Distortion(name, (), g, concave, identity=g)
 
 
 _CONSTRUCTORS: dict[str, Callable[..., Distortion]] = {

@@ -18,6 +18,7 @@ from ramu_ref import Distortion
 from ramu_ref._validate import as_finite_array, check_kind, check_simplex
 from ramu_ref.risk import _rho_last
 
+from . import _kernels
 from .mdp import UncertainMDP, model_expectations
 
 
@@ -71,11 +72,47 @@ def greedy_values(Q: np.ndarray, kind: str) -> np.ndarray:
 
 
 def model_risk(mdp: UncertainMDP, V: np.ndarray, distortion: Distortion, kind: str) -> np.ndarray:
-    """rho_{k ~ mu_{s,a}}((P_k V)(s, a)) for costs, rho+ for rewards: (S, A)."""
-    X = np.moveaxis(model_expectations(mdp, V), 0, -1)  # (S, A, K)
-    if kind == "cost":
-        return _rho_last(X, mdp.mu_sak, distortion)
-    return -_rho_last(-X, mdp.mu_sak, distortion)
+    """rho_{k ~ mu_{s,a}}((P_k V)(s, a)) for costs, rho+ for rewards: (S, A).
+
+    One BLAS/sparse product for all K models, then a numba row kernel with the cached table
+    (`risk_table`); the ramu_ref reference path when no table fits.
+    """
+    S, A, K = mdp.n_states, mdp.n_actions, mdp.n_models
+    X = model_expectations(mdp, V).reshape(S * A, K)
+    sign = 1.0 if kind == "cost" else -1.0
+    table = risk_table(mdp, distortion)
+    parallel = S * A >= _kernels.PARALLEL_MIN_ROWS
+    out = np.empty(S * A)
+    if table is None:
+        return sign * _rho_last(sign * X, mdp.mu_sak.reshape(S * A, K), distortion).reshape(S, A)
+    if isinstance(table, tuple):
+        _kernels.risk_rows_order[parallel](X, sign, *table, out)
+    else:
+        _kernels.risk_rows_subset[parallel](X, sign, table, out)
+    return out.reshape(S, A)
+
+
+_MAX_TABLE_BYTES = 1 << 30
+
+
+def risk_table(mdp: UncertainMDP, distortion: Distortion):
+    """The risk kernel's table for this MDP and distortion, built once and cached on the MDP.
+
+    A shared mu with K <= 6: the order-code table (W, pj, pk). Otherwise the subset table
+    G[m, A] = g(mu_m(A)) with one row per (s, a) (or one for a shared mu). None when that would exceed
+    1 GiB: the sweep then takes the ramu_ref reference path.
+    """
+    cache = mdp._risk_tables
+    if distortion not in cache:
+        K = mdp.n_models
+        mu_rows = mdp.mu.reshape(-1, K)
+        if mu_rows.shape[0] == 1 and K <= _kernels.MAX_ORDER_K:
+            cache[distortion] = _kernels.order_table(mu_rows[0], distortion)
+        elif K > 24 or mu_rows.shape[0] * 8 << K > _MAX_TABLE_BYTES:
+            cache[distortion] = None
+        else:
+            cache[distortion] = _kernels.subset_table(mu_rows, distortion)
+    return cache[distortion]
 
 
 def ramu_backup(mdp: UncertainMDP, V: np.ndarray, distortion: Distortion, kind: str) -> np.ndarray:

@@ -17,7 +17,11 @@ from ramu_ref._validate import SIMPLEX_ATOL, as_finite_array, check_gamma, check
 
 
 def _stack_sparse(P: Sequence[sp.spmatrix], atol: float) -> tuple[sp.csr_array, int, int]:
-    """Validate K sparse (S*A, S) models and stack them into one (K*S*A, S) CSR operator."""
+    """Validate K sparse (S*A, S) models and interleave them into one (S*A*K, S) CSR operator.
+
+    Row (s*A + a)*K + k holds P_k(. | s, a): pair-major, so the product with V comes out as (S, A, K)
+    and a sweep streams through the operator once, in order.
+    """
     if len(P) == 0:
         raise ValueError("P must hold at least one model")
     S = P[0].shape[1]
@@ -42,7 +46,11 @@ def _stack_sparse(P: Sequence[sp.spmatrix], atol: float) -> tuple[sp.csr_array, 
         blocks.append(Pk)
     if rows % S:
         raise ValueError(f"sparse models must have S*A rows; {rows} rows is not a multiple of S = {S}")
-    return sp.csr_array(sp.vstack(blocks, format="csr")), S, rows // S
+    K = len(blocks)
+    pair_major = np.arange(rows * K).reshape(rows, K) % K * rows + np.arange(rows)[:, None]
+    stacked = sp.csr_array(sp.vstack(blocks, format="csr")[pair_major.ravel()])
+    stacked.sort_indices()
+    return stacked, S, rows // S
 
 
 @dataclass(frozen=True)
@@ -63,9 +71,12 @@ class UncertainMDP:
     gamma: float
     d0: np.ndarray
     atol: float = SIMPLEX_ATOL
-    # Derived on construction: the (K*S*A, S) operator whose product with V gives every P_k V at once.
+    # Derived on construction: the operator whose product with V gives every P_k V at once;
+    # dense (K*S*A, S) (a view of P), sparse (S*A*K, S) pair-major.
     stacked: np.ndarray | sp.csr_array = field(init=False, repr=False, compare=False)
     mu_sak: np.ndarray = field(init=False, repr=False, compare=False)
+    # Per-distortion subset tables for the fused sweep kernel (tabular.bellman.risk_table).
+    _risk_tables: dict = field(init=False, repr=False, compare=False, default_factory=dict)
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -124,9 +135,9 @@ class UncertainMDP:
 
     def model(self, k: int) -> np.ndarray | sp.csr_array:
         """Model k as (S, A, S) dense or (S*A, S) sparse."""
-        S, A = self.n_states, self.n_actions
-        block = self.stacked[k * S * A : (k + 1) * S * A]
-        return block if self.is_sparse else block.reshape(S, A, S)
+        if self.is_sparse:
+            return sp.csr_array(self.stacked[k :: self.n_models])
+        return self.P[k]
 
     def signal(self, kind: str) -> np.ndarray:
         """The per-step signal of `kind`: cost c (S, A) or reward r (S, A)."""
@@ -134,9 +145,10 @@ class UncertainMDP:
 
 
 def model_expectations(mdp: UncertainMDP, V: np.ndarray) -> np.ndarray:
-    """(P_k V)(s, a) = sum_s' P_k(s' | s, a) V(s') for every model: (K, S, A).
+    """X[s, a, k] = (P_k V)(s, a) = sum_s' P_k(s' | s, a) V(s') for every model: (S, A, K).
 
     The whole data movement of a Bellman sweep: one dense GEMV or one sparse product over all K models.
     """
     K, S, A = mdp.n_models, mdp.n_states, mdp.n_actions
-    return np.asarray(mdp.stacked @ V).reshape(K, S, A)
+    X = mdp.stacked @ V
+    return X.reshape(S, A, K) if mdp.is_sparse else np.moveaxis(X.reshape(K, S, A), 0, -1)

@@ -52,6 +52,6 @@ def worst_case_model(
     distortion.require_concave("worst_case_model (Theorem 1)")
     pi = check_policy(mdp, policy)
     Q = evaluate(mdp, pi, distortion, kind, tol=tol).Q if Q is None else check_q(mdp, Q)
-    X = np.moveaxis(model_expectations(mdp, policy_values(Q, pi)), 0, -1)  # (S, A, K)
+    X = model_expectations(mdp, policy_values(Q, pi))  # (S, A, K)
     beta = envelope_maximizer(X, mdp.mu_sak, distortion, kind)
     return WorstCase(beta, mixture_model(mdp, beta), Q)

@@ -182,3 +182,42 @@ def test_demos_write_tables_and_figures(tmp_path, capsys):
     for name in ("gridworld.png", "convergence.png", "crpo.png"):
         data = (tmp_path / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
+
+
+@pytest.mark.parametrize("K", [1, 2, 5, 6, 7, 25])
+@pytest.mark.parametrize("shared", [True, False])
+@pytest.mark.parametrize("kind", ["cost", "reward"])
+def test_sweep_kernels_match_the_reference_risk(K, shared, kind):
+    """Every sweep path (order-code and subset kernels, serial and threaded, reference fallback) equals
+    ramu_ref.risk applied to the materialized per-model expectations."""
+    from tabular import _kernels
+    from tabular.bellman import model_risk, risk_table
+    from tabular.mdp import model_expectations
+
+    rng = np.random.default_rng(K)
+    S, A = (20_000, 4) if K <= 6 else (7, 2)  # 80,000 rows takes the threaded kernels
+    succ = 3
+    models = []
+    for _ in range(K):
+        cols = rng.integers(0, S, size=(S * A, succ))
+        cols[: S * A // 2, 1] = cols[: S * A // 2, 0]  # duplicate columns: summed by scipy, ties in P_k V
+        data = rng.random((S * A, succ))
+        data /= data.sum(axis=1, keepdims=True)
+        rows = np.repeat(np.arange(S * A), succ)
+        models.append(sp.csr_array((data.ravel(), (rows, cols.ravel())), shape=(S * A, S)))
+    mu = rng.dirichlet(np.ones(K)) if shared else rng.dirichlet(np.ones(K), size=(S, A))
+    if not shared:
+        mu[0, 0] = np.eye(K)[0]  # zero-probability models
+    mdp = UncertainMDP(models, mu, np.zeros((S, A)), np.zeros((S, A)), 0.9, np.full(S, 1 / S))
+    V = np.round(rng.random(S), 1)  # coarse values: many exact ties across models
+    g = rr.wang(0.75)
+    table = risk_table(mdp, g)
+    expected_path = "order" if shared and K <= _kernels.MAX_ORDER_K else "subset" if K <= 24 else "reference"
+    assert {
+        "order": isinstance(table, tuple),
+        "subset": isinstance(table, np.ndarray),
+        "reference": table is None,
+    }[expected_path]
+    X = model_expectations(mdp, V)
+    ref = rr.risk(X, mdp.mu_sak, g) if kind == "cost" else rr.risk_plus(X, mdp.mu_sak, g)
+    np.testing.assert_allclose(model_risk(mdp, V, g, kind), ref, rtol=0, atol=1e-12)

@@ -1,0 +1,151 @@
+"""Tabular sweep benchmark (issue 2): one RAMU Bellman sweep vs its bare data movement, the LP route, memory bandwidth.
+
+    python benchmarks/tabular.py            # S = 500 and 2,000 dense (A = 8), S = 100,000 sparse (A = 4), K = 5
+    python benchmarks/tabular.py --quick    # small sizes, a smoke run
+
+All timings of one case are interleaved in the same process (sweep, bare, sweep, bare, ...) and the
+median is reported, so the ratios compare like with like. Targets: sweep <= 1.15x bare; >= 1,000x faster
+than the LP route; the dense S = 2,000 sweep reading P at >= 40% of the copy bandwidth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+
+# Run as a script, this folder leads sys.path and this file's name would shadow the `tabular` package.
+_HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
+
+import numpy as np  # noqa: E402
+import scipy.sparse as sp  # noqa: E402
+
+from ramu_ref import wang
+from tabular.bellman import ramu_bellman
+from tabular.mdp import UncertainMDP, model_expectations
+from tabular.robust_lp import robust_bellman_lp
+
+G = wang(0.75)
+
+
+def dense_mdp(S: int, A: int, K: int, shared_mu: bool, rng) -> UncertainMDP:
+    P = rng.random((K, S, A, S))
+    P /= P.sum(axis=-1, keepdims=True)
+    mu = rng.dirichlet(np.ones(K)) if shared_mu else rng.dirichlet(np.ones(K), size=(S, A))
+    return UncertainMDP(P, mu, rng.random((S, A)), rng.random((S, A)), 0.99, np.full(S, 1.0 / S))
+
+
+def sparse_mdp(S: int, A: int, K: int, successors: int, shared_mu: bool, rng) -> UncertainMDP:
+    rows = S * A
+    models = []
+    for _ in range(K):
+        indices = rng.integers(0, S, size=(rows, successors))
+        indices.sort(axis=1)
+        data = rng.random((rows, successors))
+        data /= data.sum(axis=1, keepdims=True)
+        indptr = np.arange(0, rows * successors + 1, successors)
+        models.append(sp.csr_array((data.ravel(), indices.ravel().astype(np.int32), indptr), shape=(rows, S)))
+    mu = rng.dirichlet(np.ones(K)) if shared_mu else rng.dirichlet(np.ones(K), size=(S, A))
+    return UncertainMDP(models, mu, rng.random((S, A)), rng.random((S, A)), 0.99, np.full(S, 1.0 / S))
+
+
+def timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def interleaved(fns: dict, repeats: int) -> dict[str, float]:
+    """Median seconds of each function, run round-robin so load changes hit all of them alike."""
+    for fn in fns.values():
+        fn()  # warm-up: JIT compilation, caches, page faults
+    samples = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            samples[name].append(timed(fn))
+    return {name: statistics.median(ts) for name, ts in samples.items()}
+
+
+def copy_bandwidth(n_bytes: int, repeats: int) -> float:
+    """Bytes moved per second (read + write) by a large numpy array copy."""
+    src = np.ones(n_bytes // 8)
+    dst = np.empty_like(src)
+    t = interleaved({"copy": lambda: np.copyto(dst, src)}, repeats)["copy"]
+    return 2 * src.nbytes / t
+
+
+def operator_bytes(mdp: UncertainMDP) -> int:
+    P = mdp.stacked
+    return P.data.nbytes + P.indices.nbytes + P.indptr.nbytes if mdp.is_sparse else P.nbytes
+
+
+def bench_case(name: str, mdp: UncertainMDP, repeats: int, lp_pairs: int, rng) -> dict:
+    S, A = mdp.n_states, mdp.n_actions
+    Q = rng.random((S, A))
+    pi = np.full((S, A), 1.0 / A)
+    V = np.einsum("sa,sa->s", pi, Q)
+    t = interleaved(
+        {
+            "sweep": lambda: ramu_bellman(mdp, Q, pi, G, "cost"),
+            "bare": lambda: model_expectations(mdp, V),
+        },
+        repeats,
+    )
+    pairs = np.stack([rng.integers(0, S, lp_pairs), rng.integers(0, A, lp_pairs)], axis=1)
+    t_lp = timed(lambda: robust_bellman_lp(mdp, Q, pi, G, "cost", pairs=pairs)) / lp_pairs * S * A
+    nbytes = operator_bytes(mdp)
+    return {
+        "case": name,
+        "sweep_ms": 1e3 * t["sweep"],
+        "bare_ms": 1e3 * t["bare"],
+        "ratio": t["sweep"] / t["bare"],
+        "lp_s": t_lp,
+        "lp_speedup": t_lp / t["sweep"],
+        "sweep_GBps": nbytes / t["sweep"] / 1e9,
+        "bare_GBps": nbytes / t["bare"] / 1e9,
+        "P_GB": nbytes / 1e9,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="small sizes (smoke run)")
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--lp-pairs", type=int, default=8, help="state-action pairs solved by the LP route")
+    args = parser.parse_args()
+    rng = np.random.default_rng(0)
+    scale = 10 if args.quick else 1
+    cases = []
+    for shared in (True, False):
+        mu_label = "shared mu (K,)" if shared else "per-pair mu (S,A,K)"
+        for S in (500 // scale, 2000 // scale):
+            cases.append(
+                (f"dense S={S} A=8 K=5, {mu_label}", lambda S=S, sh=shared: dense_mdp(S, 8, 5, sh, rng))
+            )
+        S = 100_000 // scale
+        cases.append(
+            (
+                f"sparse S={S} A=4 K=5 (10 succ.), {mu_label}",
+                lambda S=S, sh=shared: sparse_mdp(S, 4, 5, 10, sh, rng),
+            )
+        )
+    bw = copy_bandwidth((1 << 27) if args.quick else (1 << 30), args.repeats)
+    print(
+        f"memory bandwidth (numpy copy of {'128 MiB' if args.quick else '1 GiB'}, read+write): {bw / 1e9:.2f} GB/s"
+    )
+    header = f"{'case':<44} {'sweep ms':>9} {'bare ms':>9} {'ratio':>6} {'LP s (scaled)':>14} {'LP/sweep':>10} {'sweep GB/s':>10} {'% copy bw':>9}"
+    print(header)
+    print("-" * len(header))
+    for name, make in cases:
+        r = bench_case(name, make(), args.repeats, args.lp_pairs, rng)
+        print(
+            f"{r['case']:<44} {r['sweep_ms']:>9.2f} {r['bare_ms']:>9.2f} {r['ratio']:>6.3f} {r['lp_s']:>14.1f} "
+            f"{r['lp_speedup']:>10.0f} {r['sweep_GBps']:>10.2f} {100 * r['sweep_GBps'] * 1e9 / bw:>8.0f}%"
+        )
+
+
+if __name__ == "__main__":
+    main()
