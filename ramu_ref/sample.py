@@ -8,10 +8,15 @@ CPU or CUDA) without leaving the array's device, so the deep learner reuses this
 
 from __future__ import annotations
 
+from typing import Any, TypeVar
+
 import numpy as np
 from array_api_compat import array_namespace, device, is_array_api_obj, is_numpy_array
 
 from .distortions import Distortion
+
+# Any array-API array: numpy.ndarray, torch.Tensor, ... (lists are read as numpy).
+Array = TypeVar("Array")
 
 
 def sample_weights(distortion: Distortion, n: int) -> np.ndarray:
@@ -27,7 +32,7 @@ def sample_weights(distortion: Distortion, n: int) -> np.ndarray:
     return levels[:-1] - levels[1:]
 
 
-def sample_risk(samples, weights, axis: int = -1):
+def sample_risk(samples: Array, weights: Any, axis: int = -1) -> Array:
     """rho_g from n equally likely samples along `axis`: sort ascending, then dot with `weights`.
 
     Args:
@@ -59,6 +64,6 @@ def sample_risk(samples, weights, axis: int = -1):
     return xp.sum(ordered * w, axis=-1)
 
 
-def sample_risk_plus(samples, weights, axis: int = -1):
+def sample_risk_plus(samples: Array, weights: Any, axis: int = -1) -> Array:
     """rho+_g from samples of a reward: -sample_risk(-samples)."""
     return -sample_risk(-samples, weights, axis)

@@ -95,7 +95,9 @@ def model_risk(mdp: UncertainMDP, V: np.ndarray, distortion: Distortion, kind: s
 _MAX_TABLE_BYTES = 1 << 30
 
 
-def risk_table(mdp: UncertainMDP, distortion: Distortion):
+def risk_table(
+    mdp: UncertainMDP, distortion: Distortion
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | np.ndarray | None:
     """The risk kernel's table for this MDP and distortion, built once and cached on the MDP.
 
     A shared mu with K <= 6: the order-code table (W, pj, pk). Otherwise the subset table

@@ -39,7 +39,9 @@ def evaluate_exact(
     return np.asarray(spla.spsolve(M, x.ravel())).reshape(S, A)
 
 
-def start_value_exact(P, signal, policy, gamma, d0) -> float:
+def start_value_exact(
+    P: np.ndarray | sp.spmatrix, signal: np.ndarray, policy: np.ndarray, gamma: float, d0: np.ndarray
+) -> float:
     """J = d0 . V^pi in a single model, by `evaluate_exact`."""
     Q = evaluate_exact(P, signal, policy, gamma)
     return float(np.asarray(d0) @ np.einsum("sa,sa->s", policy, Q))
