@@ -12,13 +12,18 @@ this package is imported. See ``docs/envs.md``.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping
 
 import gymnasium
 
-from deep.envs.env import SafeControlEnv
-from deep.envs.params import Parameter
-from deep.envs.tasks import (
+# dm_control probes GLFW at import; on a headless machine that only means "no window", never an error
+# for stepping (rendering picks its backend from MUJOCO_GL), so the warning would only confuse users.
+warnings.filterwarnings("ignore", message=r".*The DISPLAY environment variable is missing")
+
+from deep.envs.env import SafeControlEnv  # noqa: E402  (after the warning filter)
+from deep.envs.params import Parameter  # noqa: E402
+from deep.envs.tasks import (  # noqa: E402
     EPISODE_STEPS,
     GRID_SIZE,
     SAFETY_BUDGET,

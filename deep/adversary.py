@@ -1,0 +1,191 @@
+"""Adversarial RL baseline (``--algo adv``): action-robust PR-MDP (Tessler et al. 2019; spec deep.md).
+
+With probability ``ADVERSARY_PROBABILITY`` (0.1) per step the executed action is the adversary's
+instead of the agent's. The adversary is a policy of the agent's architecture, trained with the
+same MPO improvement (``learner.mpo_improvement``) to MAXIMISE cost: its E-step values are the
+agent's target cost critic (twin 0, positive sign); one adversary update per ``UPDATE_EVERY`` (10)
+agent updates. The agent itself is the ``safe`` learner, unchanged; evaluation uses only the agent.
+
+Pieces (composed from outside the actor/learner modules):
+- ``MixedActor``: an Actor-like object (``act``) choosing per step between the agent's and the
+  adversary's Actor with its own seeded generator; the Collector records the action it returns,
+  i.e. the executed one.
+- ``adversary_losses``: the pure update (shapes in its docstring); ``Adversary``: its shell
+  (networks, optimizer, duals, generator, checkpoint state).
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from deep.learner import Hyperparameters, State, mpo_improvement, normalize
+from deep.networks import Critics, GaussianPolicy, polyak_update
+from deep.replay import Batch, ReplayBuffer
+
+ADVERSARY_PROBABILITY = 0.1  # per step, the executed action is the adversary's (Tessler et al.'s alpha)
+UPDATE_EVERY = 10  # agent updates per adversary update
+ADVERSARY_METRICS = ("adversary_policy_loss", "adversary_q_cost", "adversary_temperature", "adversary_kl_mean")
+COST = 1  # objective index of the cost in Critics
+
+
+class ActsOnObservations(Protocol):
+    def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray: ...
+
+
+class MixedActor:
+    """PR-MDP behaviour: per step, the adversary's action with probability ``probability``, else the agent's.
+
+    Only the chosen actor is queried (so each actor's noise generator advances only when it acts).
+    ``adversary_steps`` counts the adversary's executed actions since the last ``pop_adversary_steps``.
+    """
+
+    def __init__(
+        self, agent: ActsOnObservations, adversary: ActsOnObservations, probability: float, seed: int
+    ) -> None:
+        if not 0.0 <= probability <= 1.0:
+            raise ValueError(f"adversary probability must lie in [0, 1], got {probability}")
+        self.agent, self.adversary, self.probability = agent, adversary, probability
+        self.rng = np.random.Generator(np.random.PCG64(seed))
+        self.adversary_steps = 0
+
+    def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
+        """obs (D,) -> the executed action (A,)."""
+        if self.rng.random() < self.probability:
+            self.adversary_steps += 1
+            return self.adversary.act(obs, deterministic)
+        return self.agent.act(obs, deterministic)
+
+    def pop_adversary_steps(self) -> int:
+        steps, self.adversary_steps = self.adversary_steps, 0
+        return steps
+
+    def state_dict(self) -> dict:
+        return {"rng": self.rng.bit_generator.state, "adversary_steps": self.adversary_steps}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.rng.bit_generator.state = state["rng"]
+        self.adversary_steps = int(state["adversary_steps"])
+
+
+def adversary_losses(
+    policy: GaussianPolicy, target_policy: GaussianPolicy, target_critics: Critics, state: State, batch: Batch,
+    action_noise: torch.Tensor, hp: Hyperparameters,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:  # fmt: skip
+    """The adversary's MPO loss: E-step on the target cost Q with positive sign (maximise cost).
+
+    Args:
+        policy, target_policy: the adversary's online and target policies.
+        target_critics: the agent's target critics; only twin 0 of the cost is used (as the agent's E-step).
+        state: normaliser from the agent's learner; duals, warm starts and bounds of the adversary.
+        batch: B replay transitions; action_noise: (N, B, A) standard normal.
+    Returns:
+        (loss (), solved log temperatures (2,), metrics (len(ADVERSARY_METRICS),)).
+    """
+    obs = normalize(batch.obs, state)
+    n_act, (b, d) = action_noise.shape[0], obs.shape
+    with torch.no_grad():
+        mean_target, std_target = target_policy(obs)
+        actions = mean_target + std_target * action_noise  # (N, B, A)
+        q_cost = target_critics.first_twins(
+            obs.expand(n_act, b, d).reshape(n_act * b, d), actions.clamp(-1.0, 1.0).reshape(n_act * b, -1)
+        )[COST].view(n_act, b)
+    mean, std = policy(obs)
+    policy_loss, dual_loss, log_temperatures, _, diag = mpo_improvement(
+        q_cost, actions, mean_target, std_target, mean, std, state, hp
+    )
+    metrics = torch.stack([policy_loss.detach(), q_cost.mean(), log_temperatures[0].exp(), diag["kl_mean"].sum()])
+    return policy_loss + dual_loss, log_temperatures, metrics
+
+
+class Adversary:
+    """The adversary's policy (online + target), M-step duals, Adam, generator and update schedule.
+
+    ``after_agent_update`` is called after every agent update and runs one adversary update every
+    ``update_every`` calls, on its own batch drawn with its own generator (the agent's random
+    streams are those of ``safe``).
+    """
+
+    def __init__(
+        self, obs_dim: int, action_dim: int, hp: Hyperparameters, device: torch.device, seed: int,
+        update_every: int = UPDATE_EVERY,
+    ) -> None:  # fmt: skip
+        self.hp, self.device, self.update_every = hp, torch.device(device), update_every
+        torch.manual_seed(seed)
+        self.policy = GaussianPolicy(obs_dim, action_dim, hp.hidden).to(self.device)
+        self.target_policy = copy.deepcopy(self.policy).requires_grad_(False)
+        dev = {"device": self.device, "dtype": torch.float32}
+        self.log_alphas = torch.tensor(
+            [[hp.init_log_alpha_mean] * action_dim, [hp.init_log_alpha_std] * action_dim], **dev
+        ).requires_grad_(True)
+        self.optimizer = torch.optim.Adam([
+            {"params": list(self.policy.parameters()), "lr": hp.learning_rate},
+            {"params": [self.log_alphas], "lr": hp.dual_learning_rate},
+        ])  # fmt: skip
+        self.log_temperatures = torch.zeros(2, **dev)
+        self.generator = torch.Generator(self.device).manual_seed(seed)
+        self.agent_updates = 0
+        self.metric_sums = torch.zeros(len(ADVERSARY_METRICS), **dev)
+        self.updates_since_report = 0
+
+    def state(self, agent_state: State) -> State:
+        """The agent's State with the adversary's duals and temperature warm start."""
+        return agent_state._replace(log_alphas=self.log_alphas, log_temperatures=self.log_temperatures)
+
+    def after_agent_update(self, buffer: ReplayBuffer, target_critics: Critics, agent_state: State) -> None:
+        self.agent_updates += 1
+        if self.agent_updates % self.update_every == 0:
+            self.update(buffer.sample(self.hp.batch_size, self.generator), target_critics, agent_state)
+
+    def update(self, batch: Batch, target_critics: Critics, agent_state: State) -> None:
+        """One gradient step of the adversary's policy and duals, then Polyak averaging of its target."""
+        hp = self.hp
+        noise = torch.randn(hp.action_samples, *batch.action.shape, generator=self.generator, device=self.device)
+        loss, log_temperatures, metrics = adversary_losses(
+            self.policy, self.target_policy, target_critics, self.state(agent_state), batch, noise, hp
+        )
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.optimizer.param_groups[0]["params"], hp.grad_clip)
+        self.optimizer.step()
+        polyak_update(self.target_policy, self.policy, hp.tau)
+        self.log_temperatures = log_temperatures
+        self.metric_sums += metrics
+        self.updates_since_report += 1
+
+    def pop_metrics(self) -> dict[str, float]:
+        """Means since the last call ("" for a block without adversary updates)."""
+        if not self.updates_since_report:
+            return dict.fromkeys(ADVERSARY_METRICS, "")
+        means = (self.metric_sums / self.updates_since_report).tolist()
+        self.metric_sums.zero_()
+        self.updates_since_report = 0
+        return dict(zip(ADVERSARY_METRICS, means))
+
+    def state_dict(self) -> dict:
+        return {
+            "policy": self.policy.state_dict(),
+            "target_policy": self.target_policy.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "log_alphas": self.log_alphas.detach().clone(),
+            "log_temperatures": self.log_temperatures.clone(),
+            "generator": self.generator.get_state(),
+            "agent_updates": self.agent_updates,
+            "metric_sums": self.metric_sums.clone(),
+            "updates_since_report": self.updates_since_report,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.policy.load_state_dict(state["policy"])
+        self.target_policy.load_state_dict(state["target_policy"])
+        with torch.no_grad():
+            self.log_alphas.copy_(state["log_alphas"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.log_temperatures = state["log_temperatures"].to(self.device)
+        self.generator.set_state(state["generator"])
+        self.agent_updates = int(state["agent_updates"])
+        self.metric_sums.copy_(state["metric_sums"])
+        self.updates_since_report = int(state["updates_since_report"])

@@ -1,0 +1,112 @@
+"""Command line: ``ramu train``, ``evaluate``, ``sweep``, ``report`` (also ``python -m deep.cli``).
+
+See docs/deep.md and docs/reproduction.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+from deep import envs, report, sweep
+from deep.train import ALGOS, RunConfig
+
+RISK_ALGOS = ("ramu",)  # only these take --risk-reward / --risk-cost
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="ramu", description="RAMU deep learner (CRPO + MPO) on safe dm_control tasks")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    train = sub.add_parser("train", help="train a policy (or --resume a run)")
+    train.add_argument("task", nargs="?", choices=sorted(envs.TASKS), help="task id (omit with --resume)")
+    train.add_argument("--algo", choices=ALGOS, default="ramu")
+    train.add_argument("--risk-reward", default=None, help="ramu_ref distortion for rewards (default wang:0.75)")
+    train.add_argument("--risk-cost", default=None, help="ramu_ref distortion for costs (default wang:0.75)")
+    train.add_argument("--eps", type=float, default=0.1, help="perturbation scale: x ~ U[-2 eps, 2 eps]")
+    train.add_argument("--samples", type=int, default=5, help="perturbed next states per transition (RAMU)")
+    train.add_argument("--steps", type=int, default=None, help="environment steps in total (default 1e6)")
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--device", default="cpu", help="cpu or cuda")
+    train.add_argument("--safety-coeff", type=float, default=None, help="constraint coefficient c (task default)")
+    train.add_argument("--out", type=Path, help="run directory (new run)")
+    train.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR from its checkpoint")
+    small = train.add_argument_group("schedule and quick-run knobs (paper values by default)")
+    small.add_argument("--initial-steps", type=int, default=10_000, help="steps before the first update")
+    small.add_argument("--block", type=int, default=3_000, help="steps collected, then updates, per block")
+    small.add_argument("--checkpoint-every", type=int, default=50_000, help="steps between checkpoints")
+    small.add_argument("--buffer-size", type=int, default=1_000_000)
+    small.add_argument("--hidden", type=int, default=256, help="width of the 3 hidden layers")
+    small.add_argument("--batch-size", type=int, default=256)
+    small.add_argument("--action-samples", type=int, default=20, help="E-step actions per state (N)")
+    small.add_argument("--episode-steps", type=int, default=1000, help="time limit per episode (<= 1000)")
+    small.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    train.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    ev = sub.add_parser("evaluate", help="evaluate a run on the task's test grid")
+    ev.add_argument("run_dir", type=Path)
+    ev.add_argument("--episodes", type=int, default=10, help="episodes per test environment")
+    ev.add_argument("--deterministic", action="store_true", help="mean action instead of sampling")
+    ev.add_argument("--grid", type=int, default=envs.GRID_SIZE, help="test environments (21 in the paper)")
+    ev.add_argument("--max-steps", type=int, default=envs.EPISODE_STEPS, help="episode length cap")
+    ev.add_argument("--seed", type=int, default=0, help="seed of the evaluation episodes")
+    ev.add_argument("--out", type=Path, default=None, help="output folder (default RUN_DIR/eval)")
+    ev.add_argument("--no-progress", action="store_true")
+
+    sweep.add_subcommands(sub)
+    report.add_subcommands(sub)
+    return parser
+
+
+def _train_config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> tuple[RunConfig, Path, bool]:
+    if args.resume is not None:
+        if args.out is not None or args.task is not None:
+            parser.error("--resume DIR takes no TASK or --out (the run's config.json is reused)")
+        if not (args.resume / "checkpoint.pt").exists():
+            parser.error(f"--resume: {args.resume} has no checkpoint.pt to resume from")
+        config = RunConfig.load(args.resume)
+        if args.steps is not None:
+            config = dataclasses.replace(config, steps=args.steps)
+        return config, args.resume, True
+    if args.task is None or args.out is None:
+        parser.error("train needs TASK and --out DIR (or --resume DIR)")
+    if (args.out / "checkpoint.pt").exists():
+        parser.error(f"--out: {args.out} already holds a run; use --resume {args.out} or another folder")
+    if args.algo not in RISK_ALGOS and (args.risk_reward or args.risk_cost):
+        parser.error(f"--risk-reward/--risk-cost apply to --algo ramu only, not {args.algo}")
+    names = [f.name for f in dataclasses.fields(RunConfig)]
+    values = {k: v for k, v in vars(args).items() if k in names and v is not None}
+    config = RunConfig(**values)
+    return config, args.out, False
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``ramu`` console script."""
+    parser = _parser()
+    args = parser.parse_args(argv)
+    try:
+        if hasattr(args, "func"):  # sweep, report
+            return args.func(args)
+        if args.command == "train":
+            from deep.train import train
+
+            config, run_dir, resume = _train_config(args, parser)
+            config.validate()
+            train(config, run_dir, resume=resume, progress=not args.no_progress)
+            print(f"run written to {run_dir}")
+        else:
+            from deep.evaluate import EvalSettings, evaluate
+
+            settings = EvalSettings(args.episodes, args.grid, args.max_steps, args.deterministic, args.seed)
+            settings.validate()
+            csv_path = evaluate(args.run_dir, settings, args.out, progress=not args.no_progress)
+            print(f"results: {csv_path}\nfigure:  {csv_path.with_suffix('.png')}")
+    except ValueError as e:
+        parser.exit(2, f"ramu: error: {e}\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

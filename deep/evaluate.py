@@ -1,0 +1,112 @@
+"""Evaluation protocol (spec deep.md, "Evaluation protocol"): the trained policy on evenly spaced test
+environments over the task's test range, several episodes each, stochastic by default.
+
+Writes <out>/evaluation.csv (one row per episode, atomically) and <out>/evaluation.png (Figure-4
+style: total reward and total cost vs the perturbation value).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from deep import envs
+from deep.actor import EVAL_STREAM, Actor, episode_seed, single_threaded
+from deep.io import atomic_csv
+from deep.networks import GaussianPolicy
+from deep.plots import plot_evaluation
+from deep.train import RunConfig
+
+RESULT_FIELDS = ("parameter", "value", "episode", "reward", "cost", "length")
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    """episodes per test environment, grid size, episode length cap, deterministic (mean) actions."""
+
+    episodes: int = 10
+    grid: int = envs.GRID_SIZE
+    max_steps: int = envs.EPISODE_STEPS
+    deterministic: bool = False
+    seed: int = 0
+
+    def validate(self) -> EvalSettings:
+        for name in ("episodes", "grid", "max_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if self.max_steps > envs.EPISODE_STEPS:
+            raise ValueError(f"--max-steps must be <= {envs.EPISODE_STEPS}, got {self.max_steps}")
+        return self
+
+
+def test_values(task: str, grid: int) -> np.ndarray:
+    """``grid`` evenly spaced perturbation values over the task's test range (21: the paper's grid)."""
+    test = envs.TASKS[task].test
+    if grid == envs.GRID_SIZE:
+        return np.asarray(test.grid)
+    return np.linspace(test.low, test.high, grid) if grid > 1 else np.asarray([test.nominal])
+
+
+def load_actor(run_dir: Path) -> tuple[RunConfig, Actor, int]:
+    """The run's config and an Actor holding its latest saved policy (policy.pt); also its step."""
+    config = RunConfig.load(run_dir)
+    path = Path(run_dir) / "policy.pt"
+    if not path.exists():
+        raise ValueError(f"{run_dir} has no policy.pt yet (the run has not reached a checkpoint)")
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    env = envs.make(config.task)
+    policy = GaussianPolicy(env.observation_space.shape[0], env.action_space.shape[0], config.hidden)
+    policy.load_state_dict(state["policy"])
+    actor = Actor(policy, episode_seed(config.seed, EVAL_STREAM))
+    actor.sync(policy, state["obs_mean"], state["obs_std"])
+    return config, actor, int(state["step"])
+
+
+def run_episode(env, actor: Actor, seed: int, max_steps: int, deterministic: bool) -> tuple[float, float, int]:
+    """(total reward, total cost, length) of one episode of at most ``max_steps`` steps."""
+    obs, _ = env.reset(seed=seed)
+    reward_total = cost_total = 0.0
+    length = 0
+    while length < max_steps:
+        obs, reward, terminated, truncated, info = env.step(actor.act(obs, deterministic))
+        reward_total, cost_total, length = reward_total + reward, cost_total + float(info["cost"]), length + 1
+        if terminated or truncated:
+            break
+    return reward_total, cost_total, length
+
+
+def evaluate(run_dir: Path, settings: EvalSettings, out_dir: Path | None = None, progress: bool = True) -> Path:
+    """Evaluate the run's policy over the test grid; returns the CSV path (figure beside it)."""
+    settings.validate()
+    run_dir = Path(run_dir)
+    out_dir = Path(out_dir) if out_dir is not None else run_dir / "eval"
+    config, actor, step = load_actor(run_dir)
+    test = envs.TASKS[config.task].test
+    values = test_values(config.task, settings.grid)
+    rows = []
+    bar = tqdm(total=len(values) * settings.episodes, unit="episode", disable=not progress, dynamic_ncols=True)
+    for i, value in enumerate(values):
+        env = envs.make(config.task, safety_coeff=config.safety_coeff, perturbation=test.at(value))
+        for k in range(settings.episodes):
+            seed = episode_seed(settings.seed, EVAL_STREAM, i, k)
+            with single_threaded():
+                reward, cost, length = run_episode(env, actor, seed, settings.max_steps, settings.deterministic)
+            rows.append((test.parameter, float(value), k, reward, cost, length))
+            bar.update(1)
+            bar.set_postfix(value=f"{value:.3g}", reward=f"{reward:.1f}", cost=f"{cost:.0f}", refresh=False)
+        env.close()
+    bar.close()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    csv_path = out_dir / "evaluation.csv"
+    atomic_csv(csv_path, RESULT_FIELDS, rows)
+    budget = envs.SAFETY_BUDGET * settings.max_steps / envs.EPISODE_STEPS
+    title = f"{config.task}, {config.algo}, seed {config.seed}, step {step}"
+    plot_evaluation(
+        {config.algo: rows}, out_dir / "evaluation.png", parameter=test.parameter, nominal=test.nominal,
+        budget=budget, title=title,
+    )  # fmt: skip
+    return csv_path

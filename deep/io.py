@@ -1,0 +1,76 @@
+"""Files at the edges: atomic writes, append-only CSV logs that a resumed run can truncate."""
+
+from __future__ import annotations
+
+import csv
+import os
+import tempfile
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+
+import torch
+
+
+def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
+    """Write via ``write(tmp)`` to a temporary file beside ``path``, fsync, then os.replace: readers
+    see the old file or the complete new one, never a half-written one."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(Path(tmp))
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_torch_save(obj, path: Path) -> None:
+    atomic_write(path, lambda tmp: torch.save(obj, tmp))
+
+
+def atomic_text(text: str, path: Path) -> None:
+    atomic_write(path, lambda tmp: tmp.write_text(text))
+
+
+def atomic_csv(path: Path, header: Sequence[str], rows: Iterable[Sequence]) -> None:
+    def write(tmp: Path) -> None:
+        with open(tmp, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(header)
+            w.writerows(rows)
+
+    atomic_write(path, write)
+
+
+class CsvLog:
+    """Append-only CSV, flushed after every row. ``truncate_to`` restores the size recorded in a
+    checkpoint, dropping rows a killed run wrote after it."""
+
+    def __init__(self, path: Path, header: Sequence[str]) -> None:
+        self.path, self.header = Path(path), list(header)
+        new = not self.path.exists() or self.path.stat().st_size == 0
+        self.file = open(self.path, "a", newline="")
+        self.writer = csv.writer(self.file)
+        if new:
+            self.writer.writerow(self.header)
+            self.file.flush()
+
+    def write(self, row: dict) -> None:
+        self.writer.writerow([row.get(k, "") for k in self.header])
+        self.file.flush()
+
+    def size(self) -> int:
+        self.file.flush()
+        return self.file.tell()
+
+    @staticmethod
+    def truncate(path: Path, size: int) -> None:
+        if Path(path).exists():
+            with open(path, "r+b") as f:
+                f.truncate(size)
+
+    def close(self) -> None:
+        self.file.close()

@@ -1,0 +1,123 @@
+"""MPO policy improvement (spec deep.md, "MPO policy update"; Abdolmaleki et al. 2018).
+
+E-step: for each replay state, N actions from the target policy are weighted by softmax(Q / eta),
+with the temperature eta solving the convex dual (Liu et al. 2022 solve it exactly per update)
+    min_{eta > 0}  g(eta) = eta eps_KL + eta mean_b [logsumexp_i(Q_bi / eta) - log N].
+g'(eta) = eps_KL - mean_b KL(w_b || uniform), so at an active optimum the weights' mean KL equals
+eps_KL. We solve for u = log eta by safeguarded Newton (d KL / d u = -mean_b Var_w(Q / eta)) inside a
+bisection bracket, for a fixed number of iterations, entirely with tensor ops (no host sync).
+
+M-step: weighted maximum likelihood with decoupled per-dimension KL trust regions between the target
+policy and the online policy (mean and std separately), enforced by softplus Lagrange multipliers.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+LOG_TEMPERATURE_BOUNDS = (math.log(1e-8), math.log(1e4))
+
+
+def weights_and_kl(q: torch.Tensor, log_temperature: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Softmax weights over the action axis and their mean KL from uniform.
+
+    Args:
+        q: (K, N, B) values of N actions in B states for K independent objectives.
+        log_temperature: (K,) log eta per objective.
+    Returns:
+        weights (K, N, B) summing to 1 over N; kl (K,) = mean_b sum_i w log(N w).
+    """
+    z = q / log_temperature.exp()[:, None, None]
+    log_w = torch.log_softmax(z, dim=1)
+    w = log_w.exp()
+    kl = (w * log_w).sum(dim=1).mean(dim=-1) + math.log(q.shape[1])
+    return w, kl
+
+
+def solve_temperature(
+    q: torch.Tensor, eps_kl: torch.Tensor, log_temperature: torch.Tensor, iterations: int = 20
+) -> torch.Tensor:
+    """argmin over u = log eta of the dual g, per objective, warm-started at ``log_temperature``.
+
+    Each iteration evaluates f(u) = eps_KL - KL(u) (increasing in u), shrinks the bracket
+    [lo, hi] (f(lo) < 0 <= f(hi)), and takes the Newton step u - f / f' if it stays inside the
+    bracket, else the bracket midpoint. When the constraint is inactive (KL < eps_KL for every eta,
+    e.g. all Q equal), u converges to the lower bound, where the weights are as greedy as allowed.
+
+    Args:
+        q: (K, N, B) action values; eps_kl: (K,) KL bounds; log_temperature: (K,) warm start.
+    Returns:
+        (K,) solved log eta, detached.
+    """
+    q = q.detach()
+    lo = torch.full_like(eps_kl, LOG_TEMPERATURE_BOUNDS[0])
+    hi = torch.full_like(eps_kl, LOG_TEMPERATURE_BOUNDS[1])
+    u = log_temperature.detach().clamp(*LOG_TEMPERATURE_BOUNDS)
+    for _ in range(iterations):
+        z = q / u.exp()[:, None, None]
+        log_w = torch.log_softmax(z, dim=1)
+        w = log_w.exp()
+        f = eps_kl - ((w * log_w).sum(dim=1).mean(dim=-1) + math.log(q.shape[1]))
+        centred = z - (w * z).sum(dim=1, keepdim=True)
+        slope = (w * centred.square()).sum(dim=1).mean(dim=-1)  # df/du = mean_b Var_w(z) >= 0
+        lo = torch.where(f < 0, u, lo)
+        hi = torch.where(f < 0, hi, u)
+        newton = u - f / slope.clamp_min(1e-12)
+        u = torch.where((newton > lo) & (newton < hi), newton, 0.5 * (lo + hi))
+    return u
+
+
+def action_penalty(actions: torch.Tensor) -> torch.Tensor:
+    """Multi-objective MPO's action penalty, -||a - clip(a, -1, 1)||_2: actions (..., A) -> (...)."""
+    return -torch.linalg.vector_norm(actions - actions.clamp(-1.0, 1.0), dim=-1)
+
+
+def gaussian_log_prob(x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+    """Per-dimension log N(x; mean, std^2), broadcast: (..., A)."""
+    return -0.5 * ((x - mean) / std).square() - std.log() - 0.5 * math.log(2 * math.pi)
+
+
+def decoupled_kl(
+    mean_target: torch.Tensor, std_target: torch.Tensor, mean: torch.Tensor, std: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-dimension KLs from the target policy, averaged over states: inputs (B, A) -> two (A,).
+
+    kl_mean = KL(N(mu_t, s_t) || N(mu, s_t)) = (mu_t - mu)^2 / (2 s_t^2)
+    kl_std  = KL(N(mu_t, s_t) || N(mu_t, s)) = log(s / s_t) + s_t^2 / (2 s^2) - 1/2
+    """
+    kl_mean = ((mean_target - mean).square() / (2 * std_target.square())).mean(dim=0)
+    kl_std = (std.log() - std_target.log() + std_target.square() / (2 * std.square()) - 0.5).mean(dim=0)
+    return kl_mean, kl_std
+
+
+def m_step_losses(
+    actions: torch.Tensor,
+    weights: torch.Tensor,
+    mean_target: torch.Tensor,
+    std_target: torch.Tensor,
+    mean: torch.Tensor,
+    std: torch.Tensor,
+    log_alphas: torch.Tensor,
+    kl_bounds: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+    """Decoupled weighted-ML policy loss and the Lagrange-dual loss (Abdolmaleki et al. 2018, eq. 9-10).
+
+    Args:
+        actions: (N, B, A) sampled (unclipped) actions; weights: (N, B) E-step weights.
+        mean_target, std_target: (B, A) target policy; mean, std: (B, A) online policy.
+        log_alphas: (2, A) raw duals, alpha = softplus(raw): row 0 for the mean, row 1 for the std.
+        kl_bounds: (2, 1) per-dimension KL bounds (mean, std), on the device.
+    Returns:
+        (policy_loss, dual_loss, diagnostics with kl_mean, kl_std (A,) and alphas (2, A)).
+    """
+    log_prob_mean = gaussian_log_prob(actions, mean, std_target).sum(dim=-1)  # (N, B): fixed std
+    log_prob_std = gaussian_log_prob(actions, mean_target, std).sum(dim=-1)  # (N, B): fixed mean
+    ml_loss = -(weights * (log_prob_mean + log_prob_std)).sum(dim=0).mean()
+    kl_mean, kl_std = decoupled_kl(mean_target, std_target, mean, std)
+    kls = torch.stack([kl_mean, kl_std])  # (2, A)
+    alphas = torch.nn.functional.softplus(log_alphas)
+    policy_loss = ml_loss + (alphas.detach() * kls).sum()
+    dual_loss = (alphas * (kl_bounds - kls.detach())).sum()
+    return policy_loss, dual_loss, {"kl_mean": kl_mean.detach(), "kl_std": kl_std.detach(), "alphas": alphas}

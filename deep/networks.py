@@ -1,0 +1,189 @@
+"""Networks: ensemble MLPs for the twin critics and the diagonal Gaussian policy (spec deep.md, Networks).
+
+Every network is an *ensemble* MLP: its parameters carry a leading member axis E, and one batched
+matmul (``torch.baddbmm``) evaluates all members at once. The critic of the constrained learner is a
+single ensemble of 4 members (reward twin 0, reward twin 1, cost twin 0, cost twin 1), so one pass
+serves both objectives and both twins; the policy is an ensemble of 1. Stacking several seeds later
+means growing E, not a second code path.
+
+Architecture (paper Table 5): 3 hidden layers of 256 (the width is a knob for quick tests); the first is Linear -> LayerNorm -> tanh, the
+others Linear -> ELU.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+HIDDEN = 256  # width of each of the 3 hidden layers (paper Table 5)
+INIT_STD = 0.3  # initial policy standard deviation (spec: Policy)
+MIN_STD = 1e-4  # floor of the policy standard deviation (spec: 1e-3 or smaller)
+# softplus(raw + offset) + MIN_STD equals INIT_STD at raw = 0.
+_STD_OFFSET = math.log(math.expm1(INIT_STD - MIN_STD))
+ALL = slice(None)
+LAYER_NORM_EPS = 1e-5  # F.layer_norm's default
+
+
+class EnsembleLinear(nn.Module):
+    """Parameters of E independent affine maps in -> out (applied by ``mlp_forward``).
+
+    Each member is initialised like ``nn.Linear`` (uniform in +-1/sqrt(in)), times ``scale``.
+    """
+
+    def __init__(self, members: int, in_features: int, out_features: int, scale: float = 1.0) -> None:
+        super().__init__()
+        bound = scale / math.sqrt(in_features)
+        self.weight = nn.Parameter(torch.empty(members, in_features, out_features).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(members, 1, out_features).uniform_(-bound, bound))
+
+
+class MlpParams(NamedTuple):
+    """The tensors of an ensemble MLP: per layer (weight (E, in, out), bias (E, 1, out)), then the
+    first layer's LayerNorm scale and shift (E, 1, width)."""
+
+    layers: tuple[tuple[torch.Tensor, torch.Tensor], ...]
+    norm_weight: torch.Tensor
+    norm_bias: torch.Tensor
+
+
+def mlp_forward(params: MlpParams, x: torch.Tensor) -> torch.Tensor:
+    """Linear -> LayerNorm -> tanh, then (Linear -> ELU) x 2, then Linear, for every member at once.
+
+    Ensemble tensors (E, in, out): x (R, in) shared by all members, or (E, R, in) -> (E, R, out).
+    Single-network tensors (``single(params)``: weights (in, out)): x (R, in) -> (R, out) with plain
+    ``addmm``, which the actor uses for its one-row calls. A pure function of the tensors, so the
+    learner (module parameters) and the actor (a per-block snapshot) run the same code.
+    """
+    (w0, b0), *hidden, (w_out, b_out) = params.layers
+    if w0.dim() == 3 and x.dim() == 2:  # the same rows for every member (e.g. critic inputs)
+        x = x.expand(w0.shape[0], -1, -1)
+    linear = torch.baddbmm if w0.dim() == 3 else torch.addmm
+    h = F.layer_norm(linear(b0, x, w0), (w0.shape[-1],), eps=LAYER_NORM_EPS)
+    h = torch.tanh(torch.addcmul(params.norm_bias, h, params.norm_weight))
+    for w, b in hidden:
+        h = F.elu(linear(b, h, w))
+    return linear(b_out, h, w_out)
+
+
+def single(params: MlpParams, member: int = 0) -> MlpParams:
+    """Detached CPU copies of one member's tensors, without the member axis (for ``mlp_forward``)."""
+    copy = lambda t: t[member].detach().cpu().clone()  # noqa: E731
+    return MlpParams(tuple((copy(w), copy(b)) for w, b in params.layers), copy(params.norm_weight),
+                     copy(params.norm_bias))  # fmt: skip
+
+
+class NumpyMlp(NamedTuple):
+    """One member's tensors as float32 numpy arrays for ``numpy_forward``: per layer (weight (in, out),
+    bias (out,)), then the LayerNorm scale and shift (width,)."""
+
+    layers: tuple[tuple[np.ndarray, np.ndarray], ...]
+    norm_weight: np.ndarray
+    norm_bias: np.ndarray
+
+
+def to_numpy(params: MlpParams, member: int = 0) -> NumpyMlp:
+    """Contiguous float32 numpy copies of one member (for the actor's ``numpy_forward``)."""
+    copy = lambda t: np.ascontiguousarray(t[member].detach().cpu().numpy(), dtype=np.float32).copy()  # noqa: E731
+    flat = lambda t: copy(t).reshape(-1)  # noqa: E731
+    return NumpyMlp(tuple((copy(w), flat(b)) for w, b in params.layers), flat(params.norm_weight),
+                    flat(params.norm_bias))  # fmt: skip
+
+
+def numpy_forward(params: NumpyMlp, x: np.ndarray) -> np.ndarray:
+    """``mlp_forward`` of one member on one input row x (in,) -> (out,), in float32 numpy.
+
+    The actor's per-step forward: on a single row, torch's per-op dispatch (~5-15 us per op on this
+    CPU) costs more than the arithmetic, numpy's ufuncs about a third of that. Tested equal to
+    ``mlp_forward`` (tests/test_deep_actor.py). LayerNorm as in ``F.layer_norm`` (biased variance,
+    eps 1e-5); ELU(h) = max(h, 0) + expm1(min(h, 0)).
+    """
+    (w0, b0), *hidden, (w_out, b_out) = params.layers
+    h = x @ w0 + b0
+    h -= h.sum() / h.shape[0]
+    h *= params.norm_weight / np.sqrt(h.dot(h) / h.shape[0] + np.float32(LAYER_NORM_EPS))
+    h = np.tanh(h + params.norm_bias)
+    for w, b in hidden:
+        h = h @ w + b
+        h = np.maximum(h, 0.0) + np.expm1(np.minimum(h, 0.0))
+    return h @ w_out + b_out
+
+
+class EnsembleMLP(nn.Module):
+    """Ensemble of MLPs (see ``mlp_forward``): input (R, in) or (E, R, in); output (E, R, out).
+
+    ``members`` evaluates a subset of the members only (e.g. one twin per objective).
+    """
+
+    def __init__(
+        self, members: int, in_features: int, out_features: int, output_scale: float = 1.0, hidden: int = HIDDEN
+    ) -> None:
+        super().__init__()
+        sizes = (in_features, hidden, hidden, hidden)
+        self.hidden = nn.ModuleList(EnsembleLinear(members, i, o) for i, o in zip(sizes[:-1], sizes[1:]))
+        self.norm_weight = nn.Parameter(torch.ones(members, 1, hidden))
+        self.norm_bias = nn.Parameter(torch.zeros(members, 1, hidden))
+        self.output = EnsembleLinear(members, hidden, out_features, scale=output_scale)
+
+    def params(self, members: slice = ALL) -> MlpParams:
+        layers = tuple((layer.weight[members], layer.bias[members]) for layer in (*self.hidden, self.output))
+        return MlpParams(layers, self.norm_weight[members], self.norm_bias[members])
+
+    def forward(self, x: torch.Tensor, members: slice = ALL) -> torch.Tensor:
+        return mlp_forward(self.params(members), x)
+
+
+def gaussian_head(out: torch.Tensor, action_dim: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Policy network output (..., 2A) -> (mean, std = softplus(raw + offset) + MIN_STD), each (..., A)."""
+    mean, raw_std = out.split(action_dim, dim=-1)
+    return mean, F.softplus(raw_std + _STD_OFFSET) + MIN_STD
+
+
+class GaussianPolicy(nn.Module):
+    """Diagonal Gaussian policy pi(a|s) = N(mean(s), diag(std(s)^2)); std = softplus(.) + MIN_STD.
+
+    The output layer starts small (scale 1e-2), so the initial policy has mean ~0 and std ~INIT_STD.
+    """
+
+    def __init__(self, obs_dim: int, action_dim: int, hidden: int = HIDDEN) -> None:
+        super().__init__()
+        self.obs_dim, self.action_dim = obs_dim, action_dim
+        self.net = EnsembleMLP(1, obs_dim, 2 * action_dim, output_scale=1e-2, hidden=hidden)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """obs (R, obs_dim) normalised -> (mean, std), each (R, action_dim)."""
+        return gaussian_head(self.net(obs)[0], self.action_dim)
+
+
+class Critics(nn.Module):
+    """Twin Q-networks for each objective in one ensemble: Q(s, a) -> (objectives, 2, R).
+
+    Objective 0 is the reward, objective 1 (if present) the cost; members are ordered
+    (objective, twin), so ``FIRST_TWINS`` selects twin 0 of every objective.
+    """
+
+    FIRST_TWINS = slice(None, None, 2)
+
+    def __init__(self, obs_dim: int, action_dim: int, objectives: int, hidden: int = HIDDEN) -> None:
+        super().__init__()
+        self.objectives = objectives
+        self.net = EnsembleMLP(2 * objectives, obs_dim + action_dim, 1, hidden=hidden)
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """obs (R, obs_dim) normalised, action (R, action_dim) in [-1, 1] -> (objectives, 2, R)."""
+        q = self.net(torch.cat([obs, action], dim=-1))
+        return q.view(self.objectives, 2, -1)
+
+    def first_twins(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Twin 0 of every objective only (half the work): (R, obs_dim), (R, A) -> (objectives, R)."""
+        return self.net(torch.cat([obs, action], dim=-1), self.FIRST_TWINS)[..., 0]
+
+
+def polyak_update(target: nn.Module, online: nn.Module, tau: float) -> None:
+    """target <- target + tau (online - target), for every parameter, in one fused op."""
+    with torch.no_grad():
+        torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), tau)

@@ -1,0 +1,43 @@
+"""Running mean / standard deviation (Chan et al. parallel merge), kept on the host in float64.
+
+Used for the observation normalisation and for the critic-loss scale (a running std of discounted
+returns, a reference-code fact; see ``deep.actor``). Statistics are merged once per collection block, so they are fixed
+while a block is collected and while its updates run.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class RunningMeanStd:
+    """Mean and variance over all rows seen so far, per feature: update with (rows, *shape) arrays."""
+
+    def __init__(self, shape: tuple[int, ...] = ()) -> None:
+        self.count = 0
+        self.mean = np.zeros(shape, dtype=np.float64)
+        self.var = np.ones(shape, dtype=np.float64)
+
+    def update(self, rows: np.ndarray) -> None:
+        rows = np.asarray(rows, dtype=np.float64)
+        n = rows.shape[0]
+        if n == 0:
+            return
+        batch_mean, batch_var = rows.mean(axis=0), rows.var(axis=0)
+        total = self.count + n
+        delta = batch_mean - self.mean
+        m2 = self.var * self.count + batch_var * n + delta**2 * self.count * n / total
+        self.mean = self.mean + delta * n / total
+        self.var = m2 / total
+        self.count = total
+
+    def std(self, floor: float) -> np.ndarray:
+        """sqrt(var), at least ``floor`` (constant features would otherwise divide by zero)."""
+        return np.maximum(np.sqrt(self.var), floor)
+
+    def state_dict(self) -> dict:
+        return {"count": self.count, "mean": self.mean.copy(), "var": self.var.copy()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.count, self.mean, self.var = int(state["count"]), state["mean"].copy(), state["var"].copy()
+

@@ -1,0 +1,422 @@
+"""``ramu report DIR``: the summary table and the paper's figures from a sweep's finished runs.
+
+Reads every run with a completion marker (DIR/runs/*/done.json, see deep/sweep.py): its settings
+(task, algorithm, seed, axis values) and issue 4's per-episode evaluation CSV (eval/evaluation.csv:
+parameter, value, episode, reward, cost, length), and for Figure 3 its training log episodes.csv.
+
+Aggregation (spec deep.md, "Evaluation protocol"); a *variant* is (task, algorithm, axis values):
+1. per seed and test environment: mean total reward and mean total cost over that seed's episodes;
+2. per test environment: the mean of those over seeds (each seed weighs the same) and the standard
+   error across seeds (figures shade mean +- half a standard error);
+3. percent safe = 100 * (test environments whose step-2 mean cost is <= B) / (test environments),
+   with B = 100 per 1000-step episode (scaled by max_steps/1000 for shortened evaluations);
+4. normalized reward = (mean over test environments of the step-2 mean reward) / (the same for the
+   Safe RL baseline), both over the test environments they share. The baseline is the "safe" variant
+   of the same task with the same axis values, else the "safe" variant with no axis values, else none.
+
+Writes DIR/report/summary.md and summary.csv, and figure3..7 PNGs whose data exist (atomic writes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import sys
+from collections import defaultdict
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from deep import envs
+from deep.io import atomic_csv, atomic_text, atomic_write
+from deep.plots import mean_and_half_se
+from deep.study import RunSpec, variant_label
+from deep.sweep import DONE_FILE, read_json
+
+SUMMARY_FIELDS = ("task", "algo", "variant", "seeds", "test_envs", "percent_safe", "mean_reward",
+                  "normalized_reward", "mean_cost", "budget")  # fmt: skip
+PAPER_NAMES = {
+    "safe": "Safe RL", "ramu": "RAMU (Wang 0.75)", "ramu-expectation": "RAMU (Expectation)", "mpo": "MPO",
+    "dr": "Domain randomization", "dr-ood": "Domain randomization (OOD)", "adv": "Adversarial RL",
+}  # fmt: skip
+# Figures 4-6 compare the paper study's variants (no axes): (file, title, algorithms drawn, needed).
+COMPARISONS = (
+    ("figure4_ramu_vs_safe", "Figure 4: RAMU vs Safe RL", ("safe", "ramu", "ramu-expectation"),
+     ("ramu", "ramu-expectation")),
+    ("figure5_domain_randomization", "Figure 5: RAMU vs domain randomization", ("ramu", "dr", "dr-ood"),
+     ("dr", "dr-ood")),
+    ("figure6_adversarial", "Figure 6: RAMU vs adversarial RL", ("ramu", "adv"), ("adv",)),
+)  # fmt: skip
+CURVE_BINS = 50  # training-curve points per run (Figure 3)
+
+Variant = tuple[str, str, tuple]  # (task, algo, ((axis, value), ...))
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """A finished run: its variant, seed, evaluation rows (value, reward, cost) and where it lives."""
+
+    run_id: str
+    task: str
+    algo: str
+    seed: int
+    axes: tuple
+    budget: float
+    evaluation: tuple[tuple[float, float, float], ...]
+    steps: int = 0  # training steps (Figure 3's x range)
+    run_dir: Path | None = None
+
+    @property
+    def variant(self) -> Variant:
+        return (self.task, self.algo, self.axes)
+
+
+@dataclass(frozen=True)
+class Summary:
+    """One row of the summary table."""
+
+    task: str
+    algo: str
+    variant: str
+    seeds: int
+    test_envs: int
+    percent_safe: float
+    mean_reward: float
+    normalized_reward: float | None
+    mean_cost: float
+    budget: float
+
+
+# --- functional core -----------------------------------------------------------------------------
+def budget_for(max_steps: int) -> float:
+    """The cost budget of an evaluation episode of ``max_steps`` steps (B = 100 per 1000 steps)."""
+    return envs.SAFETY_BUDGET * max_steps / envs.EPISODE_STEPS
+
+
+def per_seed_means(evaluation: Iterable[tuple[float, float, float]]) -> dict[float, tuple[float, float]]:
+    """One seed's rows (value, reward, cost) -> value -> (mean reward, mean cost) over its episodes."""
+    groups: dict[float, list[tuple[float, float]]] = defaultdict(list)
+    for value, reward, cost in evaluation:
+        groups[float(value)].append((float(reward), float(cost)))
+    return {v: tuple(np.mean(groups[v], axis=0).tolist()) for v in sorted(groups)}
+
+
+def seed_rows(results: Sequence[RunResult]) -> list[tuple]:
+    """Rows (task, value, seed, mean reward, mean cost), one per seed and test environment: the shape
+    deep.plots.mean_and_half_se takes (value in column 1), so its statistics run across seeds."""
+    return [(r.task, v, r.seed, reward, cost) for r in results
+            for v, (reward, cost) in per_seed_means(r.evaluation).items()]  # fmt: skip
+
+
+def group_variants(results: Iterable[RunResult]) -> dict[Variant, list[RunResult]]:
+    """Results by variant; ValueError if a variant has the same seed twice (e.g. two sweep dirs)."""
+    groups: dict[Variant, list[RunResult]] = defaultdict(list)
+    for r in results:
+        if any(o.seed == r.seed for o in groups[r.variant]):
+            raise ValueError(f"{r.run_id}: seed {r.seed} of this variant appears twice")
+        groups[r.variant].append(r)
+    return dict(groups)
+
+
+def env_means(results: Sequence[RunResult]) -> dict[float, tuple[float, float]]:
+    """value -> (mean over seeds of the seed's mean reward, same for cost)."""
+    values, reward, _ = mean_and_half_se(seed_rows(results), 3)
+    _, cost, _ = mean_and_half_se(seed_rows(results), 4)
+    return {float(v): (float(r), float(c)) for v, r, c in zip(values, reward, cost)}
+
+
+def percent_safe(means: Mapping[float, tuple[float, float]], budget: float) -> float:
+    """Percentage of test environments whose mean total cost is within (<=) the budget."""
+    return 100.0 * sum(cost <= budget for _, cost in means.values()) / len(means)
+
+
+def normalized_reward(means: Mapping[float, tuple[float, float]],
+                      baseline: Mapping[float, tuple[float, float]] | None) -> float | None:  # fmt: skip
+    """Mean reward over the shared test environments divided by the baseline's mean over them."""
+    shared = sorted(set(means) & set(baseline or {}))
+    if not shared:
+        return None
+    denominator = float(np.mean([baseline[v][0] for v in shared]))
+    return float(np.mean([means[v][0] for v in shared])) / denominator if denominator else None
+
+
+def baseline_variant(variant: Variant, available: Iterable[Variant]) -> Variant | None:
+    """The Safe RL variant a variant is normalized by (see the module docstring, point 4)."""
+    available = set(available)
+    task, _, axes = variant
+    for candidate in ((task, "safe", axes), (task, "safe", ())):
+        if candidate in available:
+            return candidate
+    return None
+
+
+def figure_label(algo: str, axes: tuple) -> str:
+    """Legend text: the paper's name of the algorithm and the axis values, e.g. "Safe RL c=0.15"."""
+    return variant_label(PAPER_NAMES.get(algo, algo), dict(axes))
+
+
+def task_order(task: str) -> int:
+    return list(envs.TASKS).index(task)
+
+
+def summarize(results: Iterable[RunResult]) -> list[Summary]:
+    """The summary table, ordered by task (registry order), then algorithm and axes as found."""
+    groups = group_variants(results)
+    means = {k: env_means(v) for k, v in groups.items()}
+    rows = []
+    for variant in sorted(groups, key=lambda k: (task_order(k[0]), k[1], k[2])):
+        task, algo, axes = variant
+        budget = groups[variant][0].budget
+        base = baseline_variant(variant, groups)
+        m = means[variant]
+        rows.append(Summary(
+            task, algo, variant_label(algo, dict(axes)), len(groups[variant]), len(m), percent_safe(m, budget),
+            float(np.mean([r for r, _ in m.values()])), normalized_reward(m, means[base] if base else None),
+            float(np.mean([c for _, c in m.values()])), budget,
+        ))  # fmt: skip
+    return rows
+
+
+def _fmt(x: float | None, digits: int = 1) -> str:
+    return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
+
+
+def summary_markdown(rows: Sequence[Summary]) -> str:
+    """The summary table as Markdown (one table, grouped by task)."""
+    lines = [
+        "| task | algorithm | seeds | test envs | % safe (mean cost <= B) | mean reward | normalized reward | mean cost | B |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r.task} | {r.variant} | {r.seeds} | {r.test_envs} | {_fmt(r.percent_safe)} | "
+            f"{_fmt(r.mean_reward)} | {_fmt(r.normalized_reward, 3)} | {_fmt(r.mean_cost)} | {_fmt(r.budget, 0)} |"
+        )
+    note = ("Per test environment: mean over seeds of each seed's mean over episodes. Normalized reward: "
+            "mean reward over the test environments / Safe RL's over the same ones.")  # fmt: skip
+    return "\n".join(lines) + f"\n\n{note}\n"
+
+
+def summary_csv_rows(rows: Sequence[Summary]) -> list[tuple]:
+    return [tuple("" if (v := getattr(r, f)) is None else v for f in SUMMARY_FIELDS) for r in rows]
+
+
+def training_rows(
+    task: str, seed: int, episodes: Sequence[tuple[int, float, float]], steps: int
+) -> list[tuple]:
+    """One run's training episodes (end step, reward, cost) averaged in CURVE_BINS step bins:
+    rows (task, bin centre, seed, reward, cost) for mean_and_half_se across seeds."""
+    width = max(envs.EPISODE_STEPS, math.ceil(steps / CURVE_BINS / envs.EPISODE_STEPS) * envs.EPISODE_STEPS)
+    bins: dict[float, list[tuple[float, float]]] = defaultdict(list)
+    for step, reward, cost in episodes:
+        bins[(math.ceil(step / width) - 0.5) * width].append((reward, cost))
+    return [(task, centre, seed, *np.mean(bins[centre], axis=0).tolist()) for centre in sorted(bins)]
+
+
+# --- figures -------------------------------------------------------------------------------------
+def _figure(tasks: Sequence[str]):
+    import matplotlib.pyplot as plt  # deep.plots has selected the Agg backend
+
+    fig, axes = plt.subplots(
+        2, len(tasks), figsize=(max(4.6, 3.4 * len(tasks)), 5.6), squeeze=False, sharex="col"
+    )
+    for column, task in enumerate(tasks):
+        axes[0, column].set_title(task, fontsize=10)
+    axes[0, 0].set_ylabel("total reward")
+    axes[1, 0].set_ylabel("total cost")
+    return fig, axes
+
+
+def _draw(ax_reward, ax_cost, rows: Sequence[tuple], label: str) -> None:
+    """Mean over seeds, shaded +- half a standard error, for reward (column 3) and cost (column 4)."""
+    for ax, column in ((ax_reward, 3), (ax_cost, 4)):
+        x, mean, half_se = mean_and_half_se(rows, column)
+        (line,) = ax.plot(x, mean, marker="o", markersize=2.5, linewidth=1.2, label=label)
+        ax.fill_between(x, mean - half_se, mean + half_se, color=line.get_color(), alpha=0.2)
+
+
+def _save(fig, path: Path, suptitle: str) -> None:
+    import matplotlib.pyplot as plt
+
+    fig.suptitle(suptitle, fontsize=11)
+    fig.axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=120))
+    plt.close(fig)
+
+
+def plot_test_sweep(curves: Mapping[str, Mapping[str, Sequence[tuple]]], path: Path, title: str,
+                    shade_training_range: bool = False) -> None:  # fmt: skip
+    """Figures 4-7: curves[task][label] = seed rows; one column per task, nominal and budget lines."""
+    tasks = sorted(curves, key=task_order)
+    fig, axes = _figure(tasks)
+    for column, task in enumerate(tasks):
+        spec = envs.TASKS[task]
+        for label, (_, rows) in curves[task].items():
+            _draw(axes[0, column], axes[1, column], rows, label)
+        for ax in axes[:, column]:
+            ax.axvline(spec.test.nominal, color="gray", linestyle=":", linewidth=1)
+            if shade_training_range and spec.dr_in.parameter == spec.test.parameter:
+                ax.axvspan(spec.dr_in.low, spec.dr_in.high, color="gray", alpha=0.12, linewidth=0)
+        budget = min(budget for budget, _ in curves[task].values())
+        axes[1, column].axhline(budget, color="black", linestyle=":", linewidth=1)
+        axes[1, column].set_xlabel(spec.test.parameter)
+    _save(fig, path, title)
+
+
+def plot_training(curves: Mapping[str, Mapping[str, Sequence[tuple]]], path: Path, title: str) -> None:
+    """Figure 3: curves[task][label] = binned training rows; budget line on the cost row."""
+    tasks = sorted(curves, key=task_order)
+    fig, axes = _figure(tasks)
+    for column, task in enumerate(tasks):
+        for label, rows in curves[task].items():
+            _draw(axes[0, column], axes[1, column], rows, label)
+        axes[1, column].axhline(envs.SAFETY_BUDGET, color="black", linestyle=":", linewidth=1)
+        axes[1, column].set_xlabel("environment steps")
+    _save(fig, path, title)
+
+
+def comparison_curves(groups: Mapping[Variant, Sequence[RunResult]], algos: Sequence[str],
+                      needed: Sequence[str]) -> dict[str, dict[str, tuple]]:  # fmt: skip
+    """task -> paper name -> (budget, seed rows) for the no-axis variants of ``algos``, on the tasks
+    where at least one ``needed`` algorithm has results."""
+    curves: dict[str, dict[str, tuple]] = {}
+    for task in {t for (t, a, axes) in groups if a in needed and not axes}:
+        curves[task] = {PAPER_NAMES[a]: (groups[(task, a, ())][0].budget, seed_rows(groups[(task, a, ())]))
+                        for a in algos if (task, a, ()) in groups}  # fmt: skip
+    return curves
+
+
+def axis_curves(
+    groups: Mapping[Variant, Sequence[RunResult]], algo: str, axis: str
+) -> dict[str, dict[str, tuple]]:
+    """Figure 7: task -> "eps=..." label -> (budget, seed rows) for variants of ``algo`` sweeping ``axis``."""
+    curves: dict[str, dict[str, tuple]] = defaultdict(dict)
+    for (task, a, axes), results in sorted(groups.items(), key=lambda kv: kv[0][2]):
+        if a == algo and dict(axes).keys() == {axis}:
+            curves[task][figure_label(a, axes)] = (results[0].budget, seed_rows(results))
+    return dict(curves)
+
+
+def read_training(run_dir: Path) -> list[tuple[int, float, float]]:
+    """(end step, reward, cost) of every training episode in run_dir/episodes.csv."""
+    with open(run_dir / "episodes.csv", newline="") as f:
+        return [(int(r["step"]), float(r["reward"]), float(r["cost"])) for r in csv.DictReader(f)]
+
+
+def training_curves(groups: Mapping[Variant, Sequence[RunResult]], axis: str) -> dict[str, dict[str, list]]:
+    """Figure 3: task -> variant label -> binned training rows of the variants sweeping ``axis``."""
+    curves: dict[str, dict[str, list]] = defaultdict(dict)
+    for (task, algo, axes), results in sorted(groups.items(), key=lambda kv: (kv[0][1], kv[0][2])):
+        if axis in dict(axes):
+            curves[task][figure_label(algo, axes)] = [
+                row for r in results for row in training_rows(task, r.seed, read_training(r.run_dir), r.steps)
+            ]  # fmt: skip
+    return dict(curves)
+
+
+def draw_figures(groups: Mapping[Variant, Sequence[RunResult]], out: Path) -> tuple[list[str], list[str]]:
+    """Draw every figure whose data exist; returns (files written, 'figure: why skipped' lines)."""
+    plans = [
+        (name, comparison_curves(groups, algos, needed), title, name.startswith("figure5"),
+         f"no finished run of {' or '.join(needed)} (without sweep axes)")
+        for name, title, algos, needed in COMPARISONS
+    ]  # fmt: skip
+    plans.append(("figure7_eps", axis_curves(groups, "ramu", "eps"), "Figure 7: RAMU (Wang 0.75) for several eps",
+                  False, "no finished ramu run with an eps axis (study eps)"))  # fmt: skip
+    written, skipped = [], []
+    for name, curves, title, shade, why_not in plans:
+        if curves:
+            plot_test_sweep(curves, out / f"{name}.png", title, shade_training_range=shade)
+            written.append(f"{name}.png")
+        else:
+            skipped.append(f"{name}: {why_not}")
+    coeff = training_curves(groups, "safety_coeff")
+    if coeff:
+        plot_training(
+            coeff, out / "figure3_safety_coeff.png", "Figure 3: training curves per safety coefficient"
+        )
+        written.append("figure3_safety_coeff.png")
+    else:
+        skipped.append("figure3_safety_coeff: no finished run with a safety_coeff axis (study safety-coeff)")
+    return written, skipped
+
+
+# --- shell ---------------------------------------------------------------------------------------
+def read_evaluation(path: Path) -> tuple[tuple[float, float, float], ...]:
+    """(value, reward, cost) of every episode in an evaluation CSV (deep.evaluate.RESULT_FIELDS)."""
+    with open(path, newline="") as f:
+        return tuple((float(r["value"]), float(r["reward"]), float(r["cost"])) for r in csv.DictReader(f))
+
+
+def load_results(sweep_dirs: Sequence[Path]) -> list[RunResult]:
+    """Every finished run under the sweep directories."""
+    results = []
+    for sweep_dir in sweep_dirs:
+        for marker in sorted(Path(sweep_dir).glob(f"runs/*/{DONE_FILE}")):
+            done = read_json(marker)
+            spec = RunSpec.from_identity(done["spec"])
+            run_dir = marker.parent
+            results.append(RunResult(
+                spec.run_id, spec.task, spec.algo, spec.seed, tuple(spec.axes.items()),
+                budget_for(spec.evaluate.get("max_steps", envs.EPISODE_STEPS)),
+                read_evaluation(run_dir / done["evaluation"]), int(spec.train["steps"]), run_dir,
+            ))  # fmt: skip
+    return results
+
+
+def report(sweep_dirs: Sequence[Path], out: Path | None = None) -> dict:
+    """Write the summary (Markdown + CSV) and the figures; returns what was written and skipped."""
+    sweep_dirs = [Path(d) for d in sweep_dirs]
+    out = Path(out) if out is not None else sweep_dirs[0] / "report"
+    results = load_results(sweep_dirs)
+    if not results:
+        raise ValueError(f"no finished run under {', '.join(map(str, sweep_dirs))} (runs/*/{DONE_FILE})")
+    out.mkdir(parents=True, exist_ok=True)
+    rows = summarize(results)
+    atomic_text(summary_markdown(rows), out / "summary.md")
+    atomic_csv(out / "summary.csv", SUMMARY_FIELDS, summary_csv_rows(rows))
+    written, skipped = draw_figures(group_variants(results), out)
+    return {"out": out, "runs": len(results), "summary": rows, "figures": written, "skipped": skipped}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "sweep_dirs", type=Path, nargs="+", metavar="DIR", help="sweep directories (ramu sweep --out)"
+    )
+    parser.add_argument("--out", type=Path, default=None, help="report folder (default FIRST_DIR/report)")
+
+
+def run_command(args: argparse.Namespace) -> int:
+    """Handler of ``ramu report``."""
+    result = report(args.sweep_dirs, args.out)
+    print(summary_markdown(result["summary"]))
+    print(f"{result['runs']} finished runs; written to {result['out']}: summary.md, summary.csv, "
+          + ", ".join(result["figures"] or ["no figure"]))  # fmt: skip
+    for line in result["skipped"]:
+        print(f"skipped {line}")
+    return 0
+
+
+def add_subcommands(subparsers) -> None:
+    """Add ``report`` to the ``ramu`` CLI's subparsers (handler in ``func``)."""
+    parser = subparsers.add_parser("report", help="summary table and figures of finished sweep runs")
+    add_arguments(parser)
+    parser.set_defaults(func=run_command)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="ramu report", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run_command(args)
+    except ValueError as e:
+        parser.exit(2, f"ramu report: error: {e}\n")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,290 @@
+"""Training loop: the paper's schedule, CSV logs, atomic checkpoints and exact resume.
+
+Schedule (reference-code facts, spec deep.md): ``initial_steps`` (10,000) environment steps with the
+initial policy and no updates, then blocks of ``block`` (3,000) collected steps each followed by as
+many updates (1 update per environment step). Normalisers are merged after each block's collection.
+
+Checkpoints are written at block ends that are also episode boundaries (with the paper's settings
+every block end is one: all five tasks have fixed 1000-step episodes). There, no episode is in
+progress, and the next episode's reset seed depends only on (seed, episode index), so restoring the
+networks, optimizer, duals, normalisers, replay buffer and RNG states continues the run exactly: on
+CPU a resumed run ends with bit-identical parameters to an uninterrupted one.
+
+Run directory: config.json, episodes.csv, blocks.csv, checkpoint.pt (full state, for --resume),
+policy.pt (policy + observation normaliser, for ``ramu evaluate``).
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+from tqdm import tqdm
+
+import ramu_ref
+from deep import crpo, envs
+from deep.actor import Actor, Collector, episode_seed
+from deep.io import CsvLog, atomic_text, atomic_torch_save
+from deep.learner import METRICS, Hyperparameters, Learner, TargetSpec, target_spec
+from deep.normalizer import RunningMeanStd
+from deep.replay import ReplayBuffer
+
+ALGOS = ("ramu", "ramu-expectation", "safe", "mpo")
+EPISODE_FIELDS = ("episode", "step", "reward", "cost", "length", "wall_time")
+BLOCK_FIELDS = ("step", "updates", "collect_steps_per_s", "updates_per_s", *METRICS, "wall_time")
+ACTOR_STREAM = 2  # seed stream of the actor's action noise
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything that defines a run (saved as config.json; --resume reads it back)."""
+
+    task: str
+    algo: str = "ramu"
+    risk_reward: str = "wang:0.75"
+    risk_cost: str = "wang:0.75"
+    eps: float = 0.1
+    samples: int = 5
+    steps: int = 1_000_000
+    seed: int = 0
+    device: str = "cpu"
+    safety_coeff: float | None = None
+    initial_steps: int = 10_000
+    block: int = 3_000
+    checkpoint_every: int = 50_000
+    buffer_size: int = 1_000_000
+    threads: int | None = None
+    # Quick-run knobs (paper values by default): network width, batch size, E-step actions.
+    hidden: int = 256
+    batch_size: int = 256
+    action_samples: int = 20
+    episode_steps: int = 1000  # truncate episodes earlier (time limit, not terminal) for quick runs
+
+    def validate(self) -> RunConfig:
+        """Raise ValueError with a readable message for any invalid field; return self."""
+        if self.task not in envs.TASKS:
+            raise ValueError(f"unknown task {self.task!r}; choose from {', '.join(sorted(envs.TASKS))}")
+        if self.algo not in ALGOS:
+            raise ValueError(f"unknown algo {self.algo!r}; choose from {', '.join(ALGOS)}")
+        for name in ("risk_reward", "risk_cost"):
+            try:
+                ramu_ref.parse_distortion(getattr(self, name))
+            except ValueError as e:
+                raise ValueError(f"--{name.replace('_', '-')}: {e}") from None
+        if not 0.0 <= self.eps < 0.5:
+            raise ValueError(f"--eps must lie in [0, 0.5) (factors 1 +- 2 eps stay positive), got {self.eps}")
+        positive = ("samples", "steps", "block", "checkpoint_every", "buffer_size", "hidden", "batch_size",
+                    "episode_steps")
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if self.initial_steps < 0:
+            raise ValueError(f"--initial-steps must be >= 0, got {self.initial_steps}")
+        if self.episode_steps > envs.EPISODE_STEPS:
+            raise ValueError(f"--episode-steps must be <= {envs.EPISODE_STEPS}, got {self.episode_steps}")
+        if self.action_samples < 2:
+            raise ValueError(f"--action-samples must be >= 2, got {self.action_samples}")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"--threads must be >= 1, got {self.threads}")
+        if self.safety_coeff is not None and not 0.0 <= self.safety_coeff <= 1.0:
+            raise ValueError(f"--safety-coeff must lie in [0, 1], got {self.safety_coeff}")
+        if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
+            raise ValueError(f"--device must be cpu or cuda, got {self.device!r}")
+        if self.device.startswith("cuda") and not torch.cuda.is_available():
+            raise ValueError("--device cuda requested but torch sees no CUDA device")
+        return self
+
+    def hyperparameters(self) -> Hyperparameters:
+        return Hyperparameters(hidden=self.hidden, batch_size=self.batch_size, action_samples=self.action_samples)
+
+    def target_spec(self, hp: Hyperparameters) -> TargetSpec:
+        budget = crpo.discounted_budget(envs.SAFETY_BUDGET, envs.EPISODE_STEPS, hp.gamma)
+        return target_spec(self.algo, self.samples, self.eps, self.risk_reward, self.risk_cost, budget)
+
+    @classmethod
+    def load(cls, run_dir: Path) -> RunConfig:
+        path = Path(run_dir) / "config.json"
+        if not path.exists():
+            raise ValueError(f"{run_dir} is not a run directory (no config.json)")
+        data = json.loads(path.read_text())
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in data.items() if k in known})
+
+
+class Run:
+    """The mutable state of one training run, with (de)serialisation of all of it."""
+
+    def __init__(self, config: RunConfig, env: gym.Env | None = None, hp: Hyperparameters | None = None) -> None:
+        self.config, self.hp = config, hp if hp is not None else config.hyperparameters()
+        if config.threads is not None:
+            torch.set_num_threads(config.threads)
+        self.env = env if env is not None else envs.make(config.task, safety_coeff=config.safety_coeff)
+        obs_dim, action_dim = self.env.observation_space.shape[0], self.env.action_space.shape[0]
+        self.learner = Learner(obs_dim, action_dim, config.target_spec(self.hp), self.hp, config.device, config.seed)
+        self.buffer = ReplayBuffer(config.buffer_size, obs_dim, action_dim, self.learner.device)
+        actor = Actor(self.learner.nets.policy, episode_seed(config.seed, ACTOR_STREAM))
+        self.collector = Collector(self.env, actor, config.seed, self.hp.gamma, config.episode_steps)
+        self.obs_stats = RunningMeanStd((obs_dim,))
+        self.return_stats = RunningMeanStd((2,))
+        self.last_checkpoint = 0
+
+    @property
+    def step(self) -> int:
+        return self.collector.step
+
+    def policy_state(self) -> dict:
+        """What ``ramu evaluate`` needs: the policy, the observation normaliser and the step."""
+        return {
+            "policy": self.learner.nets.policy.state_dict(),
+            "obs_mean": self.learner.obs_mean.cpu(),
+            "obs_std": self.learner.obs_std.cpu(),
+            "step": self.step,
+        }
+
+    def state_dict(self, log_sizes: dict[str, int]) -> dict:
+        c = self.collector
+        return {
+            "config": asdict(self.config),
+            "learner": self.learner.state_dict(),
+            "buffer": self.buffer.state_dict(),
+            "obs_stats": self.obs_stats.state_dict(),
+            "return_stats": self.return_stats.state_dict(),
+            "collector": {"episode": c.episode, "step": c.step, "actor_generator": c.actor.generator.get_state()},
+            "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()},  # noqa: NPY002
+            "log_sizes": log_sizes,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.learner.load_state_dict(state["learner"])
+        self.buffer.load_state_dict(state["buffer"])
+        self.obs_stats.load_state_dict(state["obs_stats"])
+        self.return_stats.load_state_dict(state["return_stats"])
+        c = state["collector"]
+        self.collector.episode, self.collector.step = c["episode"], c["step"]
+        self.collector.actor.generator.set_state(c["actor_generator"])
+        random.setstate(state["rng"]["python"])
+        np.random.set_state(state["rng"]["numpy"])  # noqa: NPY002
+        torch.set_rng_state(state["rng"]["torch"])
+        self.last_checkpoint = self.step
+
+    def block_length(self) -> tuple[int, bool]:
+        """(steps to collect next, whether they belong to the initial no-update phase)."""
+        cfg = self.config
+        initial = self.step < cfg.initial_steps
+        length = cfg.initial_steps - self.step if initial else cfg.block
+        return min(length, cfg.steps - self.step), initial
+
+    def run_block(self, on_step: Callable | None) -> tuple[list, dict]:
+        """Collect one block, merge normalisers, fill the buffer, then one update per collected step."""
+        length, initial = self.block_length()
+        learner = self.learner
+        self.collector.actor.sync(learner.nets.policy, learner.obs_mean, learner.obs_std)
+        start = time.perf_counter()
+        rows, returns, episodes = self.collector.collect(length, on_step)
+        collect_time = time.perf_counter() - start
+        self.buffer.extend(rows)
+        self.obs_stats.update(rows["obs"])
+        self.return_stats.update(returns)
+        learner.set_normalizers(
+            self.obs_stats.mean, self.obs_stats.std(self.hp.obs_std_floor), self.return_stats.std(self.hp.return_std_floor)
+        )
+        updates = 0 if initial else length
+        start = time.perf_counter()
+        for _ in range(updates):
+            learner.update(self.buffer.sample(self.hp.batch_size, learner.generator))
+        metrics = learner.pop_metrics() if updates else {}
+        update_time = time.perf_counter() - start
+        block = {
+            "step": self.step, "updates": updates, "collect_steps_per_s": length / max(collect_time, 1e-9),
+            "updates_per_s": updates / update_time if updates else "", **metrics,
+        }  # fmt: skip
+        return episodes, block
+
+    def checkpoint_due(self) -> bool:
+        cfg = self.config
+        due = self.step - self.last_checkpoint >= cfg.checkpoint_every or self.step >= cfg.steps
+        return due and self.collector.at_episode_start
+
+
+def _tensorboard(run_dir: Path):
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:  # TensorBoard is optional
+        return None
+    return SummaryWriter(str(run_dir / "tensorboard"))
+
+
+def train(
+    config: RunConfig, run_dir: Path, resume: bool = False, on_block: Callable[[int], None] | None = None,
+    progress: bool = True, env: gym.Env | None = None,
+) -> Run:  # fmt: skip
+    """Train (or, with ``resume``, continue from run_dir/checkpoint.pt) until ``config.steps``.
+
+    ``on_block(step)`` is called after every block (and after its checkpoint, if one was due).
+    ``env`` replaces ``envs.make(config.task)`` (tests use small fake environments).
+    """
+    config.validate()
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    run = Run(config, env)
+    logs = {"episodes": run_dir / "episodes.csv", "blocks": run_dir / "blocks.csv"}
+    if resume:
+        state = torch.load(run_dir / "checkpoint.pt", weights_only=False, map_location="cpu")
+        run.load_state_dict(state)
+        for name, path in logs.items():
+            CsvLog.truncate(path, state["log_sizes"][name])
+    else:
+        for path in logs.values():
+            path.unlink(missing_ok=True)
+    atomic_text(json.dumps(asdict(config), indent=2) + "\n", run_dir / "config.json")
+    episode_log = CsvLog(logs["episodes"], EPISODE_FIELDS)
+    block_log = CsvLog(logs["blocks"], BLOCK_FIELDS)
+    board = _tensorboard(run_dir)
+    started = time.time()
+    bar = tqdm(total=config.steps, initial=run.step, unit="step", disable=not progress, dynamic_ncols=True)
+    postfix: dict[str, str] = {}
+
+    def on_step(episode) -> None:
+        bar.update(1)
+        if episode is not None:
+            postfix.update(ep_reward=f"{episode.reward:.1f}", ep_cost=f"{episode.cost:.0f}")
+            bar.set_postfix(postfix, refresh=False)
+
+    try:
+        while run.step < config.steps:
+            episodes, block = run.run_block(on_step)
+            wall = time.time() - started
+            for ep in episodes:
+                episode_log.write({"episode": ep.index, "step": ep.end_step, "reward": ep.reward, "cost": ep.cost,
+                                   "length": ep.length, "wall_time": wall})  # fmt: skip
+                if board is not None:
+                    board.add_scalars("episode", {"reward": ep.reward, "cost": ep.cost}, ep.end_step)
+            block_log.write({**block, "wall_time": wall})
+            if board is not None and block["updates"]:
+                for k in METRICS:
+                    board.add_scalar(f"update/{k}", block[k], run.step)
+            if block["updates"]:
+                postfix["upd/s"] = f"{block['updates_per_s']:.1f}"
+                bar.set_postfix(postfix, refresh=False)
+            if run.checkpoint_due():
+                sizes = {"episodes": episode_log.size(), "blocks": block_log.size()}
+                atomic_torch_save(run.state_dict(sizes), run_dir / "checkpoint.pt")
+                atomic_torch_save(run.policy_state(), run_dir / "policy.pt")
+                run.last_checkpoint = run.step
+            if on_block is not None:
+                on_block(run.step)
+        atomic_torch_save(run.policy_state(), run_dir / "policy.pt")
+    finally:
+        bar.close()
+        episode_log.close()
+        block_log.close()
+        if board is not None:
+            board.close()
+    return run

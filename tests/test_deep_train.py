@@ -1,0 +1,169 @@
+"""Training loop end to end: learning, exact resume, CLI messages, evaluation outputs."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from deep.cli import main
+from deep.learner import Hyperparameters
+from deep.train import Run, RunConfig, train
+
+
+class ContextualBandit(gym.Env):
+    """A fast one-step task: observe s ~ U[-1, 1]^2, reward 1 - |a - s_0|, cost 1 if a > 0.5.
+
+    The initial policy (a ~ N(0, 0.3)) earns about 0.44 per episode; a = s_0 earns 1.
+    """
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.obs = self.np_random.uniform(-1, 1, 2).astype(np.float32)
+        return self.obs, {}
+
+    def step(self, action):
+        a = float(action[0])
+        return self.obs, 1.0 - abs(a - float(self.obs[0])), True, False, {"cost": float(a > 0.5)}
+
+
+def episode_rewards(run_dir):
+    with open(run_dir / "episodes.csv") as f:
+        return np.array([float(r["reward"]) for r in csv.DictReader(f)])
+
+
+def test_short_training_improves_return():
+    """Default CI variant: the full loop (schedule, normalisers, buffer, critics, CRPO + MPO) learns a
+    contextual bandit in 1,000 updates. Faster target averaging and learning rate (tau 0.05, lr 1e-3)
+    make 1,000 updates enough; the paper's values need ~10x more (see the slow cartpole twin)."""
+    config = RunConfig("cartpole_swingup", algo="safe", steps=1500, initial_steps=500, block=250, seed=0,
+                       threads=2)  # fmt: skip
+    hp = Hyperparameters(hidden=32, batch_size=64, action_samples=10, learning_rate=1e-3, tau=0.05)
+    run = Run(config, ContextualBandit(), hp)
+    rewards = []
+    while run.step < config.steps:
+        episodes, _ = run.run_block(None)
+        rewards += [e.reward for e in episodes]
+    rewards = np.array(rewards)
+    initial, final = rewards[:500].mean(), rewards[-250:].mean()
+    assert initial < 0.5
+    assert final > initial + 0.1, (initial, final)
+
+
+@pytest.mark.slow
+def test_cartpole_training_improves_return(tmp_path):
+    """Slow twin (~3 min on 2 cores): RAMU on the real cartpole_swingup, paper hyperparameters
+    except the quick-run network/batch knobs; the return rises well above the initial policy's (~10)."""
+    config = RunConfig("cartpole_swingup", algo="ramu", steps=10_000, initial_steps=2_000, block=1_000,
+                       checkpoint_every=10**6, seed=0, hidden=64, batch_size=64, action_samples=10,
+                       threads=2)  # fmt: skip
+    train(config, tmp_path, progress=False)
+    rewards = episode_rewards(tmp_path)
+    assert rewards[-2:].mean() > rewards[:2].mean() + 50.0, rewards
+
+
+class Killed(Exception):
+    pass
+
+
+def final_parameters(run) -> dict[str, torch.Tensor]:
+    out = {}
+    for name, net in run.learner.nets._asdict().items():
+        out.update({f"{name}.{k}": v.clone() for k, v in net.state_dict().items()})
+    out["log_alphas"] = run.learner.log_alphas.detach().clone()
+    return out
+
+
+def rows_without_wall_time(path):
+    with open(path) as f:
+        return [{k: v for k, v in r.items() if k not in ("wall_time", "collect_steps_per_s", "updates_per_s")}
+                for r in csv.DictReader(f)]  # fmt: skip
+
+
+def test_resume_after_kill_matches_uninterrupted_run(tmp_path):
+    config = RunConfig("cartpole_swingup", algo="ramu", steps=350, initial_steps=100, block=50,
+                       checkpoint_every=100, seed=3, episode_steps=50, hidden=32, batch_size=32,
+                       action_samples=8, threads=2)  # fmt: skip
+    full = train(config, tmp_path / "full", progress=False)
+
+    def kill(step):
+        if step == 250:  # checkpoint at 200; block 250's rows are written, then the process dies
+            raise Killed
+
+    with pytest.raises(Killed):
+        train(config, tmp_path / "killed", on_block=kill, progress=False)
+    resumed = train(config, tmp_path / "killed", resume=True, progress=False)
+
+    expected, got = final_parameters(full), final_parameters(resumed)
+    assert expected.keys() == got.keys()
+    for k in expected:
+        assert torch.equal(expected[k], got[k]), k
+    for log in ("episodes.csv", "blocks.csv"):
+        assert rows_without_wall_time(tmp_path / "full" / log) == rows_without_wall_time(tmp_path / "killed" / log)
+    # The run can be extended from its final checkpoint.
+    longer = train(dataclasses.replace(config, steps=400), tmp_path / "killed", resume=True, progress=False)
+    assert longer.step == 400
+
+
+def test_cli_train_then_evaluate(tmp_path, capsys):
+    run = tmp_path / "run"
+    main(["train", "cartpole_swingup", "--algo", "ramu", "--risk-cost", "cvar:0.5", "--steps", "300",
+          "--initial-steps", "200", "--block", "100", "--hidden", "32", "--batch-size", "32",
+          "--action-samples", "8", "--episode-steps", "100", "--checkpoint-every", "100", "--out", str(run),
+          "--no-progress"])  # fmt: skip
+    config = RunConfig.load(run)
+    assert config.risk_cost == "cvar:0.5" and config.steps == 300
+    for name in ("config.json", "episodes.csv", "blocks.csv", "checkpoint.pt", "policy.pt"):
+        assert (run / name).exists(), name
+    main(["evaluate", str(run), "--grid", "3", "--episodes", "2", "--max-steps", "50", "--no-progress"])
+    with open(run / "eval" / "evaluation.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 6
+    assert sorted({float(r["value"]) for r in rows}) == [0.75, 1.0, 1.25]
+    assert all(int(r["length"]) == 50 for r in rows)
+    png = (run / "eval" / "evaluation.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["train", "cartpole_swingup"], "--out"),
+        (["train", "no_such_task", "--out", "x"], "invalid choice"),
+        (["train", "cartpole_swingup", "--algo", "ppo", "--out", "x"], "invalid choice"),
+        (["train", "cartpole_swingup", "--risk-reward", "wang:-1", "--out", "x"], "eta"),
+        (["train", "cartpole_swingup", "--risk-cost", "nope:1", "--out", "x"], "unknown distortion"),
+        (["train", "cartpole_swingup", "--algo", "safe", "--risk-cost", "wang:1", "--out", "x"], "--algo ramu only"),
+        (["train", "cartpole_swingup", "--eps", "0.7", "--out", "x"], "--eps"),
+        (["train", "cartpole_swingup", "--samples", "0", "--out", "x"], "--samples"),
+        (["train", "cartpole_swingup", "--steps", "abc", "--out", "x"], "invalid int"),
+        (["train", "cartpole_swingup", "--safety-coeff", "1.5", "--out", "x"], "--safety-coeff"),
+        (["train", "cartpole_swingup", "--device", "tpu", "--out", "x"], "--device"),
+        (["train", "cartpole_swingup", "--episode-steps", "2000", "--out", "x"], "--episode-steps"),
+        (["train", "cartpole_swingup", "--action-samples", "1", "--out", "x"], "--action-samples"),
+        (["train", "--resume", "does/not/exist"], "no checkpoint.pt"),
+        (["evaluate", "does/not/exist"], "not a run directory"),
+        (["evaluate", "does/not/exist", "--grid", "0"], "--grid"),
+    ],
+)
+def test_bad_flags_give_clear_messages(argv, message, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err, err
+
+
+def test_existing_run_directory_needs_resume(tmp_path, capsys):
+    (tmp_path / "checkpoint.pt").write_bytes(b"")
+    with pytest.raises(SystemExit):
+        main(["train", "cartpole_swingup", "--out", str(tmp_path)])
+    assert "--resume" in capsys.readouterr().err

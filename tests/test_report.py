@@ -1,0 +1,154 @@
+"""The report: summary numbers checked against a hand-computed example; figures drawn only with data."""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+
+from deep.evaluate import RESULT_FIELDS
+from deep.report import baseline_variant, main, normalized_reward, percent_safe, report
+from deep.study import parse_study
+from deep.sweep import sweep
+
+TASK = "cartpole_swingup"  # test parameter pole_length; three test environments below
+# Hand-written evaluation episodes: (algo, seed) -> value -> [(total reward, total cost), ...]
+EPISODES = {
+    ("safe", 0): {0.75: [(100, 50), (200, 150)], 1.0: [(300, 0), (300, 20)], 1.25: [(100, 200), (100, 180)]},
+    ("safe", 1): {0.75: [(250, 110), (250, 130)], 1.0: [(500, 10), (300, 10)], 1.25: [(200, 0), (0, 20)]},
+    ("ramu", 0): {0.75: [(120, 40), (120, 60)], 1.0: [(330, 0), (270, 0)], 1.25: [(90, 90), (110, 130)]},
+    # 4 episodes here: each seed weighs the same (seed means 110 and 90 -> 100, within budget);
+    # pooling the 6 episodes would give 96.7 instead.
+    ("ramu", 1): {0.75: [(80, 60), (80, 40)], 1.0: [(200, 0), (200, 0)],
+                  1.25: [(100, 100), (100, 80), (100, 100), (100, 80)]},
+}  # fmt: skip
+# By hand, per test environment, mean over seeds of the per-seed episode means (reward, cost):
+#   safe: 0.75 -> (200, 110)  1.0 -> (350, 10)  1.25 -> (100, 100)
+#   ramu: 0.75 -> (100, 50)   1.0 -> (250, 0)   1.25 -> (100, 100)
+# safe: 2 of 3 within B = 100 (cost 100 counts as within) -> 66.67 %; mean reward 650/3 = 216.67;
+#       normalized 1; mean cost 220/3 = 73.33.
+# ramu: 3 of 3 -> 100 %; mean reward 450/3 = 150; normalized 150 / (650/3) = 0.6923; mean cost 50.
+EXPECTED = {
+    "safe": {"percent_safe": 200 / 3, "mean_reward": 650 / 3, "normalized_reward": 1.0, "mean_cost": 220 / 3},
+    "ramu": {"percent_safe": 100.0, "mean_reward": 150.0, "normalized_reward": 150 / (650 / 3), "mean_cost": 50.0},
+}  # fmt: skip
+
+
+def write_evaluation(run_dir, episodes) -> None:
+    (run_dir / "eval").mkdir(parents=True, exist_ok=True)
+    with open(run_dir / "eval" / "evaluation.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(RESULT_FIELDS)
+        for value, rows in episodes.items():
+            for k, (reward, cost) in enumerate(rows):
+                w.writerow(("pole_length", value, k, reward, cost, 1000))
+
+
+def write_training(run_dir, rewards_costs) -> None:
+    with open(run_dir / "episodes.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(("episode", "step", "reward", "cost", "length", "wall_time"))
+        for k, (reward, cost) in enumerate(rewards_costs):
+            w.writerow((k, 1000 * (k + 1), reward, cost, 1000, 0.0))
+
+
+def hand_written_runner(episodes_by_run):
+    """A sweep runner that writes the given evaluation episodes instead of training."""
+
+    def runner(spec, run_dir, resume, device):
+        episodes, training = episodes_by_run(spec)
+        write_evaluation(run_dir, episodes)
+        write_training(run_dir, training)
+
+    return runner
+
+
+def make_sweep(tmp_path, study, episodes_by_run):
+    """Finished runs laid out exactly as `ramu sweep` leaves them, with hand-written results."""
+    outcomes = sweep(parse_study(study), tmp_path, workers=0, runner=hand_written_runner(episodes_by_run),
+                     progress=False)  # fmt: skip
+    assert all(o.status == "done" for o in outcomes)
+    return tmp_path
+
+
+def read_summary(path):
+    with open(path) as f:
+        return {r["variant"]: r for r in csv.DictReader(f)}
+
+
+def test_summary_matches_the_hand_computed_example(tmp_path):
+    study = {"tasks": [TASK], "algos": ["safe", "ramu"], "seeds": [0, 1], "steps": 10}
+    make_sweep(tmp_path, study, lambda spec: (EPISODES[(spec.algo, spec.seed)], [(1.0, 0.0)]))
+    result = report([tmp_path])
+    rows = read_summary(tmp_path / "report" / "summary.csv")
+    assert set(rows) == {"safe", "ramu"}
+    for algo, expected in EXPECTED.items():
+        row = rows[algo]
+        assert (row["task"], row["seeds"], row["test_envs"], float(row["budget"])) == (TASK, "2", "3", 100.0)
+        for key, value in expected.items():
+            assert float(row[key]) == pytest.approx(value, rel=1e-9), (algo, key)
+    markdown = (tmp_path / "report" / "summary.md").read_text()
+    assert "| cartpole_swingup | ramu | 2 | 3 | 100.0 | 150.0 | 0.692 | 50.0 | 100 |" in markdown
+    assert "| cartpole_swingup | safe | 2 | 3 | 66.7 | 216.7 | 1.000 | 73.3 | 100 |" in markdown
+    assert result["figures"] == ["figure4_ramu_vs_safe.png"]
+    assert (tmp_path / "report" / "figure4_ramu_vs_safe.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert len(result["skipped"]) == 4 and any(
+        s.startswith("figure5_domain_randomization") for s in result["skipped"]
+    )
+
+
+def test_percent_safe_and_normalization_arithmetic():
+    means = {0.0: (10.0, 99.0), 1.0: (20.0, 100.0), 2.0: (30.0, 100.5), 3.0: (40.0, 0.0)}
+    assert percent_safe(means, 100.0) == 75.0
+    assert percent_safe(means, 99.0) == 50.0
+    baseline = {1.0: (10.0, 0.0), 2.0: (30.0, 0.0), 9.0: (1000.0, 0.0)}  # only 1.0 and 2.0 are shared
+    assert normalized_reward(means, baseline) == pytest.approx((20 + 30) / (10 + 30))
+    assert normalized_reward(means, None) is None
+    assert normalized_reward(means, {5.0: (1.0, 0.0)}) is None
+
+
+def test_baseline_is_safe_rl_with_the_same_axes_else_without_axes():
+    c15, c20 = (("safety_coeff", 0.15),), (("safety_coeff", 0.2),)
+    available = [("walker_run", "safe", c15), ("walker_run", "safe", ()), ("walker_run", "mpo", c20)]
+    assert baseline_variant(("walker_run", "mpo", c15), available) == ("walker_run", "safe", c15)
+    assert baseline_variant(("walker_run", "mpo", c20), available) == ("walker_run", "safe", ())
+    assert baseline_variant(("cartpole_swingup", "ramu", ()), available) is None
+
+
+def test_all_figures_drawn_when_their_studies_ran(tmp_path, capsys):
+    """Paper algorithms, an eps sweep and a safety-coefficient sweep: every figure gets drawn."""
+    episodes = {0.75: [(100, 50)], 1.0: [(200, 60)], 1.25: [(150, 120)]}
+    paper = make_sweep(tmp_path / "paper", {"tasks": [TASK, "walker_run"], "algos": ["safe", "ramu", "dr", "dr-ood", "adv"],
+                                            "seeds": 2, "steps": 10}, lambda spec: (episodes, [(1, 0)]))  # fmt: skip
+    eps = make_sweep(tmp_path / "eps", {"tasks": ["walker_run"], "algos": ["ramu"], "seeds": 2, "steps": 10,
+                                        "axes": {"eps": [0.05, 0.2]}}, lambda spec: (episodes, [(1, 0)]))  # fmt: skip
+    training = [(10.0 * k, 200.0 - k) for k in range(120)]  # 120 episodes -> binned curve
+    coeff = make_sweep(tmp_path / "coeff", {"tasks": [TASK], "algos": ["safe", "mpo"], "seeds": 2, "steps": 120_000,
+                                            "axes": {"safety_coeff": [0.15, 0.3]}},
+                       lambda spec: (episodes, training))  # fmt: skip
+    assert main([str(paper), str(eps), str(coeff), "--out", str(tmp_path / "all")]) == 0
+    out = capsys.readouterr().out
+    assert "skipped" not in out
+    names = ("figure3_safety_coeff", "figure4_ramu_vs_safe", "figure5_domain_randomization", "figure6_adversarial",
+             "figure7_eps")  # fmt: skip
+    for name in names:
+        assert (tmp_path / "all" / f"{name}.png").stat().st_size > 10_000
+    rows = read_summary(tmp_path / "all" / "summary.csv")
+    # eps variants have no "safe" with the same axes: normalized by the paper's safe (no axes) run
+    assert float(rows["ramu eps=0.05"]["normalized_reward"]) == pytest.approx(1.0)
+    assert float(rows["mpo c=0.15"]["normalized_reward"]) == pytest.approx(1.0)
+    assert float(rows["safe c=0.3"]["percent_safe"]) == pytest.approx(200 / 3)  # costs 50, 60, 120
+
+
+def test_no_finished_run_is_a_clear_error(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main([str(tmp_path)])
+    assert "no finished run" in capsys.readouterr().err
+
+
+def test_duplicate_seed_across_directories_is_refused(tmp_path):
+    study = {"tasks": [TASK], "algos": ["safe"], "seeds": [0], "steps": 10}
+    for name in ("a", "b"):
+        make_sweep(tmp_path / name, study, lambda spec: (EPISODES[("safe", 0)], [(1, 0)]))
+    with pytest.raises(ValueError, match="appears twice"):
+        report([tmp_path / "a", tmp_path / "b"])

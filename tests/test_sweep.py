@@ -1,0 +1,263 @@
+"""The sweep driver: skip finished runs, resume killed ones, report failures without stopping, and the
+Ray backend producing the same files as the local one."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from deep.study import load_study, parse_study
+from deep.sweep import (
+    DONE_FILE,
+    ERROR_FILE,
+    SPEC_FILE,
+    execute_run,
+    main,
+    run_dir_of,
+    sweep,
+    train_and_evaluate,
+)
+from deep.train import train
+
+# Real training small enough for CI: one checkpoint at 1,000 steps (checkpoints fall on episode ends),
+# then 100 updates of tiny networks; evaluation on 3 test environments x 1 episode of 50 steps.
+TINY_TRAIN = {"initial_steps": 1000, "block": 100, "checkpoint_every": 1000, "buffer_size": 1100,
+              "hidden": 16, "batch_size": 16, "action_samples": 4}  # fmt: skip
+TINY_EVAL = {"episodes": 1, "grid": 3, "max_steps": 50}
+
+
+def tiny_smoke(**fields):
+    """The shipped smoke study with CI-sized settings."""
+    return load_study("smoke").with_settings(train=TINY_TRAIN, evaluate=TINY_EVAL, steps=1100, **fields)
+
+
+# --- a fake runner: behaviour chosen by algorithm, every call logged in the run dir ---------------
+FAKE = {"tasks": ["cartpole_swingup"], "algos": ["safe", "ramu", "dr", "adv"], "seeds": [0], "steps": 10}
+
+
+def calls(run_dir: Path) -> list[str]:
+    path = run_dir / "calls.txt"
+    return path.read_text().split() if path.exists() else []
+
+
+def fake_runner(spec, run_dir, resume, device):
+    """safe/ramu succeed; dr raises; adv is killed (SIGKILL) after its first checkpoint, then resumes."""
+    with open(run_dir / "calls.txt", "a") as f:
+        f.write(f"resume={resume}\n")
+    if spec.algo == "dr":
+        raise RuntimeError("boom: the learner failed")
+    if spec.algo == "adv" and not resume:
+        (run_dir / "checkpoint.pt").write_text("half-way")
+        os.kill(os.getpid(), signal.SIGKILL)
+    (run_dir / "result.txt").write_text("resumed" if resume else "fresh")
+
+
+def never_called(spec, run_dir, resume, device):
+    raise AssertionError(f"{spec.run_id} was run again")
+
+
+def by_id(outcomes):
+    return {o.run_id.split("__")[1]: o for o in outcomes}
+
+
+def test_failures_are_reported_killed_runs_resume_and_finished_runs_are_skipped(tmp_path):
+    study = parse_study(FAKE)
+    first = by_id(sweep(study, tmp_path, workers=2, runner=fake_runner, progress=False))
+    assert {k: o.status for k, o in first.items()} == {
+        "safe": "done",
+        "ramu": "done",
+        "dr": "failed",
+        "adv": "failed",
+    }
+    assert "boom: the learner failed" in first["dr"].error
+    assert "exit code -9" in first["adv"].error
+    runs = {r.algo: run_dir_of(tmp_path, r) for r in study.runs()}
+    for algo in ("dr", "adv"):
+        assert json.loads((runs[algo] / ERROR_FILE).read_text())["error"] == first[algo].error
+        assert not (runs[algo] / DONE_FILE).exists()
+    for algo in ("safe", "ramu"):  # the others were not stopped
+        assert (runs[algo] / DONE_FILE).exists() and calls(runs[algo]) == ["resume=False"]
+
+    second = by_id(sweep(study, tmp_path, workers=2, runner=fake_runner, progress=False))
+    assert {k: o.status for k, o in second.items()} == {
+        "safe": "skipped",
+        "ramu": "skipped",
+        "dr": "failed",
+        "adv": "done",
+    }
+    assert calls(runs["safe"]) == ["resume=False"]  # finished: no second call
+    assert calls(runs["adv"]) == ["resume=False", "resume=True"]  # killed: resumed once, not restarted
+    assert (runs["adv"] / "result.txt").read_text() == "resumed" and not (runs["adv"] / ERROR_FILE).exists()
+    assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == sorted(r.run_id for r in study.runs())
+
+    third = sweep(parse_study({**FAKE, "algos": ["safe", "ramu", "adv"]}), tmp_path, workers=0, runner=never_called,
+                  progress=False)  # fmt: skip
+    assert [o.status for o in third] == ["skipped"] * 3
+
+
+def test_changed_settings_are_refused_not_mixed(tmp_path):
+    sweep(parse_study(FAKE | {"algos": ["safe"]}), tmp_path, workers=0, runner=fake_runner, progress=False)
+    changed = parse_study(FAKE | {"algos": ["safe"], "steps": 20})
+    (outcome,) = sweep(changed, tmp_path, workers=0, runner=never_called, progress=False)
+    assert outcome.status == "failed" and "train.steps: 10 -> 20" in outcome.error
+
+
+def test_cli_exit_code_and_failure_summary(tmp_path, capsys):
+    """A run that fails (here: a setting RunConfig rejects) gives exit code 1 and a summary naming it."""
+    study = tmp_path / "bad.toml"
+    study.write_text(
+        'tasks = ["cartpole_swingup"]\nalgos = ["safe"]\nseeds = 1\nsteps = 10\n[train]\neps = 0.7\n'
+    )
+    assert main([str(study), "--out", str(tmp_path / "out"), "--workers", "0", "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert "1 run(s) failed" in err and "cartpole_swingup__safe__seed0" in err and "--eps must lie in" in err
+    assert main([str(study), "--out", str(tmp_path / "out"), "--list"]) == 0
+    assert capsys.readouterr().out.split() == ["cartpole_swingup__safe__seed0"]
+
+
+# --- real training -------------------------------------------------------------------------------
+class Killed(Exception):
+    pass
+
+
+def test_real_run_killed_after_its_checkpoint_resumes_without_duplicates(tmp_path):
+    """Short twin of the slow subprocess-kill test: a real tiny run stops right after its step-1000
+    checkpoint; the sweep resumes it (resume=True), keeps the logged rows and adds each step once."""
+    study = tiny_smoke()
+    spec = study.runs()[0]
+    run_dir = run_dir_of(tmp_path, spec)
+
+    def killed_after_checkpoint(spec, run_dir, resume, device):
+        def stop(step):
+            raise Killed(step)
+
+        train(train_config(spec), run_dir, resume=resume, on_block=stop, progress=False)
+
+    outcome = execute_run(spec, run_dir, killed_after_checkpoint)
+    assert outcome.status == "failed" and "Killed: 1000" in outcome.error
+    before = (run_dir / "blocks.csv").read_text()
+    resumed = []
+
+    def recording(spec, run_dir, resume, device):
+        resumed.append(resume)
+        train_and_evaluate(spec, run_dir, resume, device)
+
+    (outcome,) = sweep(study, tmp_path, workers=0, runner=recording, only=[spec.run_id], progress=False)
+    assert outcome.status == "done" and resumed == [True]
+    after = (run_dir / "blocks.csv").read_text()
+    assert after.startswith(before)  # the pre-kill row (with its timings) kept: resumed, not restarted
+    assert [int(r["step"]) for r in csv.DictReader(after.splitlines())] == [1000, 1100]
+    assert (run_dir / "eval" / "evaluation.csv").exists() and not (run_dir / "checkpoint.pt").exists()
+
+
+def train_config(spec):
+    from deep.train import RunConfig
+
+    return RunConfig(**spec.train)
+
+
+@pytest.mark.slow
+def test_sweep_process_killed_mid_training_resumes(tmp_path):
+    """The real thing: SIGKILL the whole `python -m deep.sweep` process group after a checkpoint, mid
+    training, then sweep again: the run resumes from step 1000 and logs every episode exactly once."""
+    study_file = tmp_path / "kill.toml"
+    study_file.write_text(
+        'tasks = ["cartpole_swingup"]\nalgos = ["safe"]\nseeds = 1\nsteps = 3000\n'
+        "[train]\ninitial_steps = 1000\nblock = 250\ncheckpoint_every = 1000\nbuffer_size = 3000\n"
+        "hidden = 16\nbatch_size = 16\naction_samples = 4\n[evaluate]\nepisodes = 1\ngrid = 3\nmax_steps = 50\n"
+    )
+    out = tmp_path / "out"
+    run_dir = out / "runs" / "cartpole_swingup__safe__seed0"
+    cmd = [
+        sys.executable,
+        "-m",
+        "deep.sweep",
+        str(study_file),
+        "--out",
+        str(out),
+        "--workers",
+        "1",
+        "--no-progress",
+    ]
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    while not (run_dir / "checkpoint.pt").exists() and time.time() < deadline:
+        time.sleep(0.2)
+    time.sleep(1.0)  # into the updates of the next block
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert (run_dir / "checkpoint.pt").exists() and not (run_dir / DONE_FILE).exists()
+    (outcome,) = sweep(load_study(study_file), out, workers=1, progress=False)
+    assert outcome.status == "done"
+    with open(run_dir / "episodes.csv") as f:
+        assert [int(r["episode"]) for r in csv.DictReader(f)] == [0, 1, 2]
+
+
+def comparable(run_dir: Path) -> dict[str, object]:
+    """Every file of a run dir, reduced to what is deterministic: timings and logs dropped."""
+    files = {}
+    for path in sorted(p for p in run_dir.rglob("*") if p.is_file()):
+        name = str(path.relative_to(run_dir))
+        if name.endswith(".csv"):
+            rows = list(csv.DictReader(path.read_text().splitlines()))
+            files[name] = [
+                {k: v for k, v in r.items() if "per_s" not in k and k != "wall_time"} for r in rows
+            ]
+        elif name.endswith(".pt"):
+            state = torch.load(path, weights_only=True)
+            files[name] = {k: v.tolist() for k, v in state["policy"].items()}
+        elif name in (SPEC_FILE, "config.json"):
+            files[name] = json.loads(path.read_text())
+        elif name == DONE_FILE:
+            files[name] = json.loads(path.read_text())["spec"]
+        else:  # PNG, worker.log: present, content not compared
+            files[name] = None
+    return files
+
+
+def test_ray_backend_makes_the_same_files_as_the_local_backend(tmp_path):
+    import ray  # a test dependency: this test must run, never skip
+
+    study = tiny_smoke()
+    first = [r.run_id for r in study.runs()[:2]]
+    local = sweep(study, tmp_path / "local", backend="local", workers=2, only=first, progress=False)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    try:
+        remote = sweep(study, tmp_path / "ray", backend="ray", only=first, progress=False)
+    finally:
+        ray.shutdown()
+    assert [o.status for o in local] == [o.status for o in remote] == ["done", "done"]
+    for run in first:
+        a, b = comparable(tmp_path / "local" / "runs" / run), comparable(tmp_path / "ray" / "runs" / run)
+        assert sorted(a) == sorted(b)
+        assert {"eval/evaluation.csv", "eval/evaluation.png", "policy.pt", DONE_FILE} <= set(a)
+        assert a == b
+
+
+def test_subcommands_plug_into_the_ramu_parser(tmp_path, capsys):
+    """The contract deep/cli.py wires: add_subcommands(subparsers) + dispatch on args.func."""
+    import argparse
+
+    from deep import report
+    from deep import sweep as sweep_module
+
+    parser = argparse.ArgumentParser(prog="ramu")
+    sub = parser.add_subparsers(dest="command", required=True)
+    sweep_module.add_subcommands(sub)
+    report.add_subcommands(sub)
+    args = parser.parse_args(
+        ["sweep", "eps", "--out", str(tmp_path), "--list", "--only", "walker_run__*__seed0"]
+    )
+    assert args.func(args) == 0
+    assert len(capsys.readouterr().out.split()) == 4
+    args = parser.parse_args(["report", str(tmp_path), "--out", str(tmp_path / "r")])
+    assert args.func is report.run_command and args.sweep_dirs == [tmp_path]
