@@ -24,7 +24,9 @@ import numpy as np
 import scipy.sparse as sp
 
 from ramu_ref import wang
-from tabular.bellman import ramu_bellman
+from ramu_ref.risk import _rho_last
+from tabular import _kernels
+from tabular.bellman import check_policy, check_q, policy_values, ramu_bellman, risk_table
 from tabular.mdp import UncertainMDP, model_expectations
 from tabular.robust_lp import robust_bellman_lp
 
@@ -110,11 +112,33 @@ def bench_case(name: str, mdp: UncertainMDP, repeats: int, lp_pairs: int, rng) -
     }
 
 
+def breakdown(mdp: UncertainMDP, repeats: int, rng) -> dict[str, float]:
+    """Median ms of each stage of one sweep, and of the numpy reference risk the kernels replace."""
+    S, A, K = mdp.n_states, mdp.n_actions, mdp.n_models
+    Q, pi = rng.random((S, A)), np.full((S, A), 1.0 / A)
+    V = policy_values(Q, pi)
+    X = model_expectations(mdp, V).reshape(S * A, K)
+    table, out = risk_table(mdp, G), np.empty(S * A)
+    kernel = _kernels.risk_rows_order if isinstance(table, tuple) else _kernels.risk_rows_subset
+    args = table if isinstance(table, tuple) else (table,)
+    stages = {
+        "validate Q and pi": lambda: (check_q(mdp, Q), check_policy(mdp, pi)),
+        "V = pi . Q": lambda: policy_values(Q, pi),
+        "P_k V (bare)": lambda: model_expectations(mdp, V),
+        "risk kernel, 1 thread": lambda: kernel[False](X, 1.0, *args, out),
+        "risk kernel, threaded": lambda: kernel[True](X, 1.0, *args, out),
+        "c + gamma * risk": lambda: mdp.cost + mdp.gamma * out.reshape(S, A),
+        "numpy reference risk": lambda: _rho_last(X, mdp.mu_sak.reshape(S * A, K), G),
+    }
+    return {name: 1e3 * t for name, t in interleaved(stages, repeats).items()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="small sizes (smoke run)")
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--lp-pairs", type=int, default=8, help="state-action pairs solved by the LP route")
+    parser.add_argument("--breakdown", action="store_true", help="also time each stage of the sparse sweeps")
     args = parser.parse_args()
     rng = np.random.default_rng(0)
     scale = 10 if args.quick else 1
@@ -140,11 +164,15 @@ def main() -> None:
     print(header)
     print("-" * len(header))
     for name, make in cases:
-        r = bench_case(name, make(), args.repeats, args.lp_pairs, rng)
+        mdp = make()
+        r = bench_case(name, mdp, args.repeats, args.lp_pairs, rng)
         print(
             f"{r['case']:<44} {r['sweep_ms']:>9.2f} {r['bare_ms']:>9.2f} {r['ratio']:>6.3f} {r['lp_s']:>14.1f} "
             f"{r['lp_speedup']:>10.0f} {r['sweep_GBps']:>10.2f} {100 * r['sweep_GBps'] * 1e9 / bw:>8.0f}%"
         )
+        if args.breakdown and mdp.is_sparse:
+            for stage, ms in breakdown(mdp, args.repeats, rng).items():
+                print(f"    {stage:<28} {ms:8.2f} ms")
 
 
 if __name__ == "__main__":
