@@ -61,16 +61,21 @@ class Actor:
         self.obs_mean = obs_mean.detach().cpu().numpy().astype(np.float32)
         self.obs_std = obs_std.detach().cpu().numpy().astype(np.float32)
 
-    def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
-        """obs (D,) raw -> action (A,) float32 in [-1, 1]."""
+    def act(self, obs: np.ndarray, deterministic: bool = False, noise: np.ndarray | None = None) -> np.ndarray:
+        """obs (D,) raw -> action (A,) float32 in [-1, 1].
+
+        ``noise`` (A,) standard normal replaces the generator's draw (the Collector draws a whole
+        block's noise at once); ignored when ``deterministic``.
+        """
         x = (np.asarray(obs, dtype=np.float32) - self.obs_mean) / self.obs_std
         out = numpy_forward(self.params, x)
         mean = out[: self.action_dim]
         if not deterministic:
             raw_std = out[self.action_dim :] + np.float32(_STD_OFFSET)
             std = np.logaddexp(np.float32(0.0), raw_std) + np.float32(MIN_STD)  # softplus, as gaussian_head
-            noise = torch.randn((1, self.action_dim), generator=self.generator)
-            mean = mean + std * noise.numpy()[0]
+            if noise is None:
+                noise = torch.randn((1, self.action_dim), generator=self.generator).numpy()[0]
+            mean = mean + std * noise
         return np.minimum(np.maximum(mean, -1.0), 1.0)
 
 
@@ -111,46 +116,51 @@ class Collector:
     def collect(self, steps: int, on_step=None) -> tuple[dict[str, np.ndarray], np.ndarray, list[Episode]]:
         """Run ``steps`` environment steps.
 
+        The block's action noise is drawn up front, ``steps`` x A standard normals in one call on the
+        actor's generator, so the generator state at a block end depends only on the steps collected.
+
         Returns:
             (transitions as arrays keyed like ``replay.Batch``, discounted returns (steps, 2), finished
             episodes). ``on_step(episode_or_None)`` is called after every step (progress bar).
         """
-        obs_dim = self.env.observation_space.shape[0]
-        act_dim = self.env.action_space.shape[0]
-        rows = {
-            "obs": np.empty((steps, obs_dim), np.float32), "action": np.empty((steps, act_dim), np.float32),
-            "reward": np.empty(steps, np.float32), "cost": np.empty(steps, np.float32),
-            "next_obs": np.empty((steps, obs_dim), np.float32), "not_done": np.empty(steps, np.float32),
-        }  # fmt: skip
+        env, actor, gamma = self.env, self.actor, self.gamma
+        obs_dim = env.observation_space.shape[0]
+        act_dim = env.action_space.shape[0]
+        obs_rows, next_rows = np.empty((steps, obs_dim), np.float32), np.empty((steps, obs_dim), np.float32)
+        action_rows = np.empty((steps, act_dim), np.float32)
+        reward_rows, cost_rows = np.empty(steps, np.float32), np.empty(steps, np.float32)
+        not_done_rows = np.empty(steps, np.float32)
         returns = np.empty((steps, 2))
         finished = []
         with single_threaded():
-            for t in range(steps):
-                self._step(t, rows, returns, finished, on_step)
+            noise = torch.randn((steps, act_dim), generator=actor.generator).numpy()
+        ret_r, ret_c = float(self.returns[0]), float(self.returns[1])
+        for t in range(steps):
+            if self.obs is None:
+                self.obs, _ = env.reset(seed=episode_seed(self.seed, TRAIN_STREAM, self.episode))
+                ret_r = ret_c = 0.0
+            obs = self.obs
+            action = actor.act(obs, noise=noise[t])
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            cost = float(info["cost"])
+            obs_rows[t], action_rows[t], next_rows[t] = obs, action, next_obs
+            reward_rows[t], cost_rows[t], not_done_rows[t] = reward, cost, 0.0 if terminated else 1.0
+            ret_r, ret_c = reward + gamma * ret_r, cost + gamma * ret_c
+            returns[t, 0], returns[t, 1] = ret_r, ret_c
+            totals = self.totals
+            totals[0] += reward
+            totals[1] += cost
+            totals[2] += 1
+            self.step += 1
+            self.obs = next_obs
+            episode = None
+            if terminated or truncated or totals[2] >= self.max_episode_steps:
+                episode = Episode(self.episode, self.step, totals[0], totals[1], int(totals[2]))
+                finished.append(episode)
+                self.episode, self.obs, self.totals = self.episode + 1, None, [0.0, 0.0, 0.0]
+            if on_step is not None:
+                on_step(episode)
+        self.returns[:] = ret_r, ret_c
+        rows = {"obs": obs_rows, "action": action_rows, "reward": reward_rows, "cost": cost_rows,
+                "next_obs": next_rows, "not_done": not_done_rows}  # fmt: skip
         return rows, returns, finished
-
-    def _step(self, t: int, rows: dict, returns: np.ndarray, finished: list, on_step) -> None:
-        """One environment step into row t (episode bookkeeping included)."""
-        if self.obs is None:
-            self.obs, _ = self.env.reset(seed=episode_seed(self.seed, TRAIN_STREAM, self.episode))
-            self.returns[:] = 0.0
-        action = self.actor.act(self.obs)
-        next_obs, reward, terminated, truncated, info = self.env.step(action)
-        truncated = truncated or self.totals[2] + 1 >= self.max_episode_steps
-        cost = float(info["cost"])
-        rows["obs"][t], rows["action"][t], rows["next_obs"][t] = self.obs, action, next_obs
-        rows["reward"][t], rows["cost"][t], rows["not_done"][t] = reward, cost, 0.0 if terminated else 1.0
-        self.returns = np.array([reward, cost]) + self.gamma * self.returns
-        returns[t] = self.returns
-        self.totals[0] += reward
-        self.totals[1] += cost
-        self.totals[2] += 1
-        self.step += 1
-        self.obs = next_obs
-        episode = None
-        if terminated or truncated:
-            episode = Episode(self.episode, self.step, self.totals[0], self.totals[1], int(self.totals[2]))
-            finished.append(episode)
-            self.episode, self.obs, self.totals = self.episode + 1, None, [0.0, 0.0, 0.0]
-        if on_step is not None:
-            on_step(episode)

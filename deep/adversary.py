@@ -33,14 +33,20 @@ COST = 1  # objective index of the cost in Critics
 
 
 class ActsOnObservations(Protocol):
-    def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray: ...
+    """What MixedActor needs of an Actor: ``act`` and the noise ``generator``."""
+
+    generator: torch.Generator
+
+    def act(self, obs: np.ndarray, deterministic: bool = False, **noise) -> np.ndarray: ...
 
 
 class MixedActor:
     """PR-MDP behaviour: per step, the adversary's action with probability ``probability``, else the agent's.
 
-    Only the chosen actor is queried (so each actor's noise generator advances only when it acts).
-    ``adversary_steps`` counts the adversary's executed actions since the last ``pop_adversary_steps``.
+    Only the chosen actor is queried. ``generator`` is the agent's: a Collector that pre-draws a
+    block's action noise from it passes the step's ``noise`` to ``act``, which goes to the agent only;
+    the adversary draws its own noise from its own generator. ``adversary_steps`` counts the
+    adversary's executed actions since the last ``pop_adversary_steps``.
     """
 
     def __init__(
@@ -52,12 +58,16 @@ class MixedActor:
         self.rng = np.random.Generator(np.random.PCG64(seed))
         self.adversary_steps = 0
 
-    def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
-        """obs (D,) -> the executed action (A,)."""
+    @property
+    def generator(self) -> torch.Generator:
+        return self.agent.generator
+
+    def act(self, obs: np.ndarray, deterministic: bool = False, **noise) -> np.ndarray:
+        """obs (D,) -> the executed action (A,); ``noise`` (the agent's pre-drawn step noise, if any)."""
         if self.rng.random() < self.probability:
             self.adversary_steps += 1
             return self.adversary.act(obs, deterministic)
-        return self.agent.act(obs, deterministic)
+        return self.agent.act(obs, deterministic, **noise)
 
     def pop_adversary_steps(self) -> int:
         steps, self.adversary_steps = self.adversary_steps, 0

@@ -14,6 +14,7 @@ from deep import envs, report, sweep
 from deep.train import ALGOS, RunConfig
 
 RISK_ALGOS = ("ramu",)  # only these take --risk-reward / --risk-cost
+PERTURBATION_ALGOS = ("ramu", "ramu-expectation")  # only these use --eps / --samples
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -22,11 +23,15 @@ def _parser() -> argparse.ArgumentParser:
 
     train = sub.add_parser("train", help="train a policy (or --resume a run)")
     train.add_argument("task", nargs="?", choices=sorted(envs.TASKS), help="task id (omit with --resume)")
-    train.add_argument("--algo", choices=ALGOS, default="ramu")
+    train.add_argument(
+        "--algo", choices=ALGOS, default=None,
+        help="ramu (default), ramu-expectation, safe, mpo; baselines: dr / dr-ood (domain randomization over "
+        "the task's in- / out-of-distribution range), adv (action-robust adversary, probability 0.1)",
+    )  # fmt: skip
     train.add_argument("--risk-reward", default=None, help="ramu_ref distortion for rewards (default wang:0.75)")
     train.add_argument("--risk-cost", default=None, help="ramu_ref distortion for costs (default wang:0.75)")
-    train.add_argument("--eps", type=float, default=0.1, help="perturbation scale: x ~ U[-2 eps, 2 eps]")
-    train.add_argument("--samples", type=int, default=5, help="perturbed next states per transition (RAMU)")
+    train.add_argument("--eps", type=float, default=None, help="RAMU perturbation scale: x ~ U[-2 eps, 2 eps] (0.1)")
+    train.add_argument("--samples", type=int, default=None, help="perturbed next states per transition (RAMU, 5)")
     train.add_argument("--steps", type=int, default=None, help="environment steps in total (default 1e6)")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--device", default="cpu", help="cpu or cuda")
@@ -62,8 +67,8 @@ def _parser() -> argparse.ArgumentParser:
 
 def _train_config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> tuple[RunConfig, Path, bool]:
     if args.resume is not None:
-        if args.out is not None or args.task is not None:
-            parser.error("--resume DIR takes no TASK or --out (the run's config.json is reused)")
+        if args.out is not None or args.task is not None or args.algo is not None:
+            parser.error("--resume DIR takes no TASK, --out or --algo (the run's config.json is reused)")
         if not (args.resume / "checkpoint.pt").exists():
             parser.error(f"--resume: {args.resume} has no checkpoint.pt to resume from")
         config = RunConfig.load(args.resume)
@@ -74,8 +79,11 @@ def _train_config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> 
         parser.error("train needs TASK and --out DIR (or --resume DIR)")
     if (args.out / "checkpoint.pt").exists():
         parser.error(f"--out: {args.out} already holds a run; use --resume {args.out} or another folder")
-    if args.algo not in RISK_ALGOS and (args.risk_reward or args.risk_cost):
-        parser.error(f"--risk-reward/--risk-cost apply to --algo ramu only, not {args.algo}")
+    algo = args.algo or RunConfig.algo
+    if algo not in RISK_ALGOS and (args.risk_reward or args.risk_cost):
+        parser.error(f"--risk-reward/--risk-cost apply to --algo ramu only, not {algo}")
+    if algo not in PERTURBATION_ALGOS and (args.eps is not None or args.samples is not None):
+        parser.error(f"--eps/--samples apply to --algo ramu or ramu-expectation only, not {algo}")
     names = [f.name for f in dataclasses.fields(RunConfig)]
     values = {k: v for k, v in vars(args).items() if k in names and v is not None}
     config = RunConfig(**values)

@@ -319,4 +319,3 @@ class Learner:
         self.generator.set_state(state["generator"])
         self.metric_sums.copy_(state["metric_sums"])
         self.updates_since_report = int(state["updates_since_report"])
-

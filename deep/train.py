@@ -10,8 +10,14 @@ progress, and the next episode's reset seed depends only on (seed, episode index
 networks, optimizer, duals, normalisers, replay buffer and RNG states continues the run exactly: on
 CPU a resumed run ends with bit-identical parameters to an uninterrupted one.
 
-Run directory: config.json, episodes.csv, blocks.csv, checkpoint.pt (full state, for --resume),
-policy.pt (policy + observation normaliser, for ``ramu evaluate``).
+Baselines (spec deep.md, "Baselines"): ``dr`` / ``dr-ood`` train the ``safe`` learner on envs that
+re-draw the task's ``dr_in`` / ``dr_out`` parameter uniformly at every reset (the draw comes from the
+env's generator, reseeded by each episode's reset seed, so resume stays exact); ``adv`` trains the
+``safe`` learner on PR-MDP behaviour with an MPO adversary maximising cost (deep/adversary.py).
+
+Run directory: config.json (the RunConfig, plus the derived training ``randomization``), episodes.csv,
+blocks.csv, checkpoint.pt (full state, for --resume), policy.pt (the agent's policy + observation
+normaliser, for ``ramu evaluate``; never the adversary).
 """
 
 from __future__ import annotations
@@ -29,17 +35,21 @@ import torch
 from tqdm import tqdm
 
 import ramu_ref
-from deep import crpo, envs
+from deep import adversary, crpo, envs
 from deep.actor import Actor, Collector, episode_seed
 from deep.io import CsvLog, atomic_text, atomic_torch_save
 from deep.learner import METRICS, Hyperparameters, Learner, TargetSpec, target_spec
 from deep.normalizer import RunningMeanStd
 from deep.replay import ReplayBuffer
 
-ALGOS = ("ramu", "ramu-expectation", "safe", "mpo")
+ALGOS = ("ramu", "ramu-expectation", "safe", "mpo", "dr", "dr-ood", "adv")
+# The baselines train the safe learner (ordinary targets, CRPO + MPO); only their data differ.
+LEARNER_ALGO = {"dr": "safe", "dr-ood": "safe", "adv": "safe"}
 EPISODE_FIELDS = ("episode", "step", "reward", "cost", "length", "wall_time")
 BLOCK_FIELDS = ("step", "updates", "collect_steps_per_s", "updates_per_s", *METRICS, "wall_time")
+ADV_BLOCK_FIELDS = (*BLOCK_FIELDS[:-1], "adversary_action_fraction", *adversary.ADVERSARY_METRICS, "wall_time")
 ACTOR_STREAM = 2  # seed stream of the actor's action noise
+ADVERSARY_STREAM, ADVERSARY_ACTOR_STREAM, MIXING_STREAM = 3, 4, 5  # adv: networks/updates, noise, coin
 
 
 @dataclass(frozen=True)
@@ -101,12 +111,23 @@ class RunConfig:
             raise ValueError("--device cuda requested but torch sees no CUDA device")
         return self
 
+    def randomization(self) -> dict[str, tuple[float, float]] | None:
+        """The training envs' per-reset randomization (``dr``: the task's dr_in, ``dr-ood``: dr_out)."""
+        spec = envs.TASKS[self.task]
+        ranges = {"dr": spec.dr_in, "dr-ood": spec.dr_out}.get(self.algo)
+        return None if ranges is None else ranges.as_randomization()
+
+    def record(self) -> dict:
+        """config.json's content: the fields, plus the derived training randomization (null if none)."""
+        return {**asdict(self), "randomization": self.randomization()}
+
     def hyperparameters(self) -> Hyperparameters:
         return Hyperparameters(hidden=self.hidden, batch_size=self.batch_size, action_samples=self.action_samples)
 
     def target_spec(self, hp: Hyperparameters) -> TargetSpec:
         budget = crpo.discounted_budget(envs.SAFETY_BUDGET, envs.EPISODE_STEPS, hp.gamma)
-        return target_spec(self.algo, self.samples, self.eps, self.risk_reward, self.risk_cost, budget)
+        algo = LEARNER_ALGO.get(self.algo, self.algo)
+        return target_spec(algo, self.samples, self.eps, self.risk_reward, self.risk_cost, budget)
 
     @classmethod
     def load(cls, run_dir: Path) -> RunConfig:
@@ -125,12 +146,23 @@ class Run:
         self.config, self.hp = config, hp if hp is not None else config.hyperparameters()
         if config.threads is not None:
             torch.set_num_threads(config.threads)
-        self.env = env if env is not None else envs.make(config.task, safety_coeff=config.safety_coeff)
+        self.env = env if env is not None else make_training_env(config)
         obs_dim, action_dim = self.env.observation_space.shape[0], self.env.action_space.shape[0]
         self.learner = Learner(obs_dim, action_dim, config.target_spec(self.hp), self.hp, config.device, config.seed)
         self.buffer = ReplayBuffer(config.buffer_size, obs_dim, action_dim, self.learner.device)
-        actor = Actor(self.learner.nets.policy, episode_seed(config.seed, ACTOR_STREAM))
-        self.collector = Collector(self.env, actor, config.seed, self.hp.gamma, config.episode_steps)
+        self.actor = Actor(self.learner.nets.policy, episode_seed(config.seed, ACTOR_STREAM))
+        behaviour = self.actor
+        self.adversary: adversary.Adversary | None = None
+        if config.algo == "adv":
+            self.adversary = adversary.Adversary(
+                obs_dim, action_dim, self.hp, self.learner.device, episode_seed(config.seed, ADVERSARY_STREAM)
+            )
+            self.adversary_actor = Actor(self.adversary.policy, episode_seed(config.seed, ADVERSARY_ACTOR_STREAM))
+            behaviour = self.mixed_actor = adversary.MixedActor(
+                self.actor, self.adversary_actor, adversary.ADVERSARY_PROBABILITY,
+                episode_seed(config.seed, MIXING_STREAM),
+            )  # fmt: skip
+        self.collector = Collector(self.env, behaviour, config.seed, self.hp.gamma, config.episode_steps)
         self.obs_stats = RunningMeanStd((obs_dim,))
         self.return_stats = RunningMeanStd((2,))
         self.last_checkpoint = 0
@@ -156,10 +188,14 @@ class Run:
             "buffer": self.buffer.state_dict(),
             "obs_stats": self.obs_stats.state_dict(),
             "return_stats": self.return_stats.state_dict(),
-            "collector": {"episode": c.episode, "step": c.step, "actor_generator": c.actor.generator.get_state()},
+            "collector": {"episode": c.episode, "step": c.step, "actor_generator": self.actor.generator.get_state()},
             "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()},  # noqa: NPY002
             "log_sizes": log_sizes,
-        }
+            **({} if self.adversary is None else {"adversary": {
+                "learner": self.adversary.state_dict(), "mixing": self.mixed_actor.state_dict(),
+                "actor_generator": self.adversary_actor.generator.get_state(),
+            }}),
+        }  # fmt: skip
 
     def load_state_dict(self, state: dict) -> None:
         self.learner.load_state_dict(state["learner"])
@@ -168,7 +204,11 @@ class Run:
         self.return_stats.load_state_dict(state["return_stats"])
         c = state["collector"]
         self.collector.episode, self.collector.step = c["episode"], c["step"]
-        self.collector.actor.generator.set_state(c["actor_generator"])
+        self.actor.generator.set_state(c["actor_generator"])
+        if self.adversary is not None:
+            self.adversary.load_state_dict(state["adversary"]["learner"])
+            self.mixed_actor.load_state_dict(state["adversary"]["mixing"])
+            self.adversary_actor.generator.set_state(state["adversary"]["actor_generator"])
         random.setstate(state["rng"]["python"])
         np.random.set_state(state["rng"]["numpy"])  # noqa: NPY002
         torch.set_rng_state(state["rng"]["torch"])
@@ -184,8 +224,10 @@ class Run:
     def run_block(self, on_step: Callable | None) -> tuple[list, dict]:
         """Collect one block, merge normalisers, fill the buffer, then one update per collected step."""
         length, initial = self.block_length()
-        learner = self.learner
-        self.collector.actor.sync(learner.nets.policy, learner.obs_mean, learner.obs_std)
+        learner, adv = self.learner, self.adversary
+        self.actor.sync(learner.nets.policy, learner.obs_mean, learner.obs_std)
+        if adv is not None:
+            self.adversary_actor.sync(adv.policy, learner.obs_mean, learner.obs_std)
         start = time.perf_counter()
         rows, returns, episodes = self.collector.collect(length, on_step)
         collect_time = time.perf_counter() - start
@@ -199,7 +241,12 @@ class Run:
         start = time.perf_counter()
         for _ in range(updates):
             learner.update(self.buffer.sample(self.hp.batch_size, learner.generator))
+            if adv is not None:
+                adv.after_agent_update(self.buffer, learner.nets.target_critics, learner.state())
         metrics = learner.pop_metrics() if updates else {}
+        if adv is not None:
+            metrics |= {"adversary_action_fraction": self.mixed_actor.pop_adversary_steps() / length,
+                        **adv.pop_metrics()}  # fmt: skip
         update_time = time.perf_counter() - start
         block = {
             "step": self.step, "updates": updates, "collect_steps_per_s": length / max(collect_time, 1e-9),
@@ -211,6 +258,15 @@ class Run:
         cfg = self.config
         due = self.step - self.last_checkpoint >= cfg.checkpoint_every or self.step >= cfg.steps
         return due and self.collector.at_episode_start
+
+
+def make_training_env(config: RunConfig) -> gym.Env:
+    """The task's training env; dr/dr-ood re-draw their parameter at every reset (never repeating, so
+    a 1-model cache: each cached model holds ~12.6 MB)."""
+    randomization = config.randomization()
+    if randomization is None:
+        return envs.make(config.task, safety_coeff=config.safety_coeff)
+    return envs.make(config.task, safety_coeff=config.safety_coeff, randomization=randomization, cache_size=1)
 
 
 def _tensorboard(run_dir: Path):
@@ -243,9 +299,9 @@ def train(
     else:
         for path in logs.values():
             path.unlink(missing_ok=True)
-    atomic_text(json.dumps(asdict(config), indent=2) + "\n", run_dir / "config.json")
+    atomic_text(json.dumps(config.record(), indent=2) + "\n", run_dir / "config.json")
     episode_log = CsvLog(logs["episodes"], EPISODE_FIELDS)
-    block_log = CsvLog(logs["blocks"], BLOCK_FIELDS)
+    block_log = CsvLog(logs["blocks"], ADV_BLOCK_FIELDS if config.algo == "adv" else BLOCK_FIELDS)
     board = _tensorboard(run_dir)
     started = time.time()
     bar = tqdm(total=config.steps, initial=run.step, unit="step", disable=not progress, dynamic_ncols=True)

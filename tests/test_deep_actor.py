@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from deep.actor import Actor
-from deep.networks import GaussianPolicy
+from deep.networks import EnsembleMLP, GaussianPolicy, mlp_forward, numpy_forward, single, to_numpy
 from deep.replay import ReplayBuffer
 
 
@@ -32,6 +32,40 @@ def test_actor_matches_the_policy_module():
         policy.net.output.bias.add_(1.0)
     torch.testing.assert_close(torch.from_numpy(actor.act(obs, deterministic=True)),
                                expected_mean[0].clamp(-1, 1), rtol=1e-5, atol=1e-6)  # fmt: skip
+
+
+def test_numpy_forward_equals_the_torch_forward():
+    """The actor's numpy forward is the learner's ``mlp_forward`` (float32, random weights and inputs)."""
+    torch.manual_seed(3)
+    for width, in_dim, out_dim in ((256, 24, 12), (16, 5, 4)):
+        net = EnsembleMLP(2, in_dim, out_dim, hidden=width)
+        with torch.no_grad():  # unit-scale activations; non-trivial LayerNorm scale and shift
+            for layer in (*net.hidden, net.output):
+                layer.weight.normal_(0.0, layer.weight.shape[1] ** -0.5)
+                layer.bias.normal_(0.0, 0.5)
+            net.norm_weight.normal_(1.0, 0.5)
+            net.norm_bias.normal_(0.0, 0.5)
+        for member in (0, 1):
+            params = net.params()
+            for x in torch.randn(8, in_dim) * 3.0:
+                expected = mlp_forward(single(params, member), x[None])[0].detach()
+                got = numpy_forward(to_numpy(params, member), x.numpy())
+                assert got.dtype == np.float32 and got.shape == (out_dim,)
+                torch.testing.assert_close(torch.from_numpy(got), expected, rtol=1e-5, atol=1e-5)
+
+
+def test_actor_uses_given_noise():
+    torch.manual_seed(0)
+    policy = GaussianPolicy(5, 3, hidden=16)
+    actor = Actor(policy, seed=1)
+    obs = np.random.default_rng(0).normal(size=5).astype(np.float32)
+    noise = np.array([0.5, -2.0, 1.0], np.float32)
+    state = actor.generator.get_state()
+    with torch.no_grad():
+        mean, std = policy(torch.from_numpy(obs)[None])
+    torch.testing.assert_close(torch.from_numpy(actor.act(obs, noise=noise)),
+                               (mean + std * torch.from_numpy(noise))[0].clamp(-1, 1), rtol=1e-5, atol=1e-6)  # fmt: skip
+    assert torch.equal(actor.generator.get_state(), state)  # given noise: the generator is not touched
 
 
 def test_replay_buffer_wraps_and_round_trips():
