@@ -261,3 +261,39 @@ def test_subcommands_plug_into_the_ramu_parser(tmp_path, capsys):
     assert len(capsys.readouterr().out.split()) == 4
     args = parser.parse_args(["report", str(tmp_path), "--out", str(tmp_path / "r")])
     assert args.func is report.run_command and args.sweep_dirs == [tmp_path]
+
+
+# --- the smoke study: what CI runs --------------------------------------------------------------
+def smoke_then_report(tmp_path, only):
+    from deep.report import report
+
+    study = tiny_smoke()
+    outcomes = sweep(study, tmp_path, workers=2, only=only, progress=False)
+    failed = {o.run_id: o.error for o in outcomes if o.status != "done"}
+    assert not failed, failed
+    written = report([tmp_path])
+    assert written["runs"] == len(outcomes)
+    ran = {(spec.task, spec.algo) for spec in study.runs() if not only or spec.run_id in only}
+    assert {(s.task, s.algo) for s in written["summary"]} == ran
+    assert {"figure4_ramu_vs_safe.png", "figure5_domain_randomization.png", "figure6_adversarial.png"} <= set(written["figures"])
+    for s in written["summary"]:  # the Safe RL baseline of every task ran, so every row is normalized
+        assert s.normalized_reward is not None, s
+    return study
+
+
+def test_smoke_study_every_algorithm_and_every_task_trains_evaluates_and_reports(tmp_path):
+    """CI's cut of the smoke study: each of the 7 algorithms once and each of the 5 tasks at least once
+    (plus safe on every task, the report's baseline), real tiny training + evaluation, then the report."""
+    study = tiny_smoke()
+    tasks, algos = study.tasks, study.algos
+    pairs = {(tasks[i % len(tasks)], algo) for i, algo in enumerate(algos)} | {(t, "safe") for t in tasks}
+    only = [r.run_id for r in study.runs() if (r.task, r.algo) in pairs]
+    assert len(only) == len(pairs) == 11
+    smoke_then_report(tmp_path, only)
+
+
+@pytest.mark.slow
+def test_whole_smoke_study_trains_evaluates_and_reports(tmp_path):
+    """All 35 runs of the smoke study (about 3.5 minutes on 2 cores at these sizes)."""
+    study = smoke_then_report(tmp_path, only=())
+    assert len(study.runs()) == 35
