@@ -1,6 +1,6 @@
 """Benchmark of the deep learner: updates/s of the RAMU and Safe RL updates, collection steps/s.
 
-    .venv/bin/python benchmarks/learner.py [--threads 2] [--updates 60] [--repeats 3] [--steps 3000]
+    .venv/bin/python benchmarks/learner.py [--threads 2] [--updates 60] [--repeats 3] [--steps 3000] [--compile]
 
 Update shapes are the paper's: batch 256, N = 20 E-step actions, n = 5 perturbed next states
 (RAMU), twin reward and twin cost critics, 3x256 networks, walker_walk dimensions (obs 24,
@@ -35,18 +35,24 @@ def filled_buffer(obs_dim: int, action_dim: int, device: torch.device, rows: int
     return buffer
 
 
-def updates_per_second(algo: str, updates: int, device: str, obs_dim: int = 24, action_dim: int = 6) -> float:
+def make_learner(algo: str, device: str, compile: bool, obs_dim: int = 24, action_dim: int = 6):
+    """(learner, filled buffer, seconds of warm-up: 3 updates, which include the compile if any)."""
     hp = Hyperparameters()
-    learner = Learner(obs_dim, action_dim, target_spec(algo), hp, device, seed=0)
+    learner = Learner(obs_dim, action_dim, target_spec(algo), hp, device, seed=0, compile=compile)
     buffer = filled_buffer(obs_dim, action_dim, learner.device)
-    for _ in range(3):  # warm-up (allocator, MKL)
+    start = time.perf_counter()
+    for _ in range(3):  # warm-up (allocator, MKL; Inductor's compile)
         learner.update(buffer.sample(hp.batch_size, learner.generator))
     learner.pop_metrics()
-    if device.startswith("cuda"):
+    return learner, buffer, time.perf_counter() - start
+
+
+def updates_per_second(learner: Learner, buffer: ReplayBuffer, updates: int) -> float:
+    if learner.device.type == "cuda":
         torch.cuda.synchronize()
     start = time.perf_counter()
     for _ in range(updates):
-        learner.update(buffer.sample(hp.batch_size, learner.generator))
+        learner.update(buffer.sample(learner.hp.batch_size, learner.generator))
     learner.pop_metrics()  # the one host sync per block
     return updates / (time.perf_counter() - start)
 
@@ -79,23 +85,29 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=3000, help="collection steps per measurement")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--task", default="walker_walk")
+    parser.add_argument("--compile", action="store_true", help="also time the torch.compile'd updates (--compile)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}")
-    results: dict[str, list[float]] = {"ramu updates/s": [], "safe updates/s": [], "collect steps/s": [],
-                                       "bare env steps/s": []}  # fmt: skip
+    variants = [(algo, compiled) for compiled in ((False, True) if args.compile else (False,)) for algo in ("ramu", "safe")]
+    learners = {}
+    for algo, compiled in variants:
+        name = f"{algo}{' compiled' if compiled else ''} updates/s"
+        *learners[name], warmup = make_learner(algo, args.device, compiled)
+        print(f"{name}: warm-up (3 updates{', compile included' if compiled else ''}) {warmup:.1f} s")
+    results: dict[str, list[float]] = {name: [] for name in learners} | {"collect steps/s": [], "bare env steps/s": []}
     for r in range(args.repeats):
-        for algo in ("ramu", "safe"):
-            value = updates_per_second(algo, args.updates, args.device)
-            results[f"{algo} updates/s"].append(value)
-            print(f"repeat {r}: {algo:4s} update   {value:8.2f} updates/s")
+        for name, (learner, buffer) in learners.items():  # interleaved: eager, compiled, eager, ...
+            value = updates_per_second(learner, buffer, args.updates)
+            results[name].append(value)
+            print(f"repeat {r}: {name:26s} {value:8.2f}")
         collect, bare = collection_steps_per_second(args.task, args.steps)
         results["collect steps/s"].append(collect)
         results["bare env steps/s"].append(bare)
         print(f"repeat {r}: collection     {collect:8.0f} steps/s on {args.task} (bare env {bare:.0f} steps/s)")
     print("summary (median [min, max]):")
     for name, values in results.items():
-        print(f"  {name:18s} {statistics.median(values):9.2f}  [{min(values):.2f}, {max(values):.2f}]")
+        print(f"  {name:26s} {statistics.median(values):9.2f}  [{min(values):.2f}, {max(values):.2f}]")
 
 
 if __name__ == "__main__":

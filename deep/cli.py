@@ -48,6 +48,8 @@ def _parser() -> argparse.ArgumentParser:
     small.add_argument("--action-samples", type=int, default=20, help="E-step actions per state (N)")
     small.add_argument("--episode-steps", type=int, default=1000, help="time limit per episode (<= 1000)")
     small.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    small.add_argument("--compile", action="store_true", default=None,
+                       help="torch.compile the update (~30-40 s once, then ~1.3x faster updates on CPU)")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     ev = sub.add_parser("evaluate", help="evaluate a run on the task's test grid")

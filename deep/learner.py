@@ -15,6 +15,7 @@ calls ``.item()``.
 from __future__ import annotations
 
 import copy
+import warnings
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -221,6 +222,19 @@ def losses(
     return critic_loss + policy_loss + dual_loss, log_temperatures, metrics
 
 
+def compiled_losses():
+    """``losses`` through ``torch.compile`` (``--compile``): the same function, its forward and backward
+    fused by Inductor. Static shapes: it compiles once per run (~30-40 s on 2 CPU cores), then the update
+    runs ~1.3x faster on CPU (benchmarks/README.md). Numerically equal to ``losses`` up to float
+    reassociation (tests/test_deep_train.py); a run and its resume must use the same setting for
+    bit-identical results.
+    """
+    # Dynamo warns that it traces through array_api_compat's lru_cache'd type checks (in
+    # ramu_ref.sample_risk); those are pure functions of the array type, so tracing them is exact.
+    warnings.filterwarnings("ignore", message="Dynamo detected a call to a `functools.lru_cache`", category=UserWarning)
+    return torch.compile(losses, dynamic=False)
+
+
 class Learner:
     """Owns the networks, the optimizer (Adam; three parameter groups) and the update's generator.
 
@@ -230,9 +244,11 @@ class Learner:
     """
 
     def __init__(
-        self, obs_dim: int, action_dim: int, spec: TargetSpec, hp: Hyperparameters, device: str, seed: int
-    ) -> None:
+        self, obs_dim: int, action_dim: int, spec: TargetSpec, hp: Hyperparameters, device: str, seed: int,
+        compile: bool = False,
+    ) -> None:  # fmt: skip
         self.obs_dim, self.action_dim, self.spec, self.hp = obs_dim, action_dim, spec, hp
+        self.losses = compiled_losses() if compile else losses
         self.device = torch.device(device)
         torch.manual_seed(seed)
         policy = GaussianPolicy(obs_dim, action_dim, hp.hidden).to(self.device)
@@ -277,7 +293,7 @@ class Learner:
     def update(self, batch: Batch) -> None:
         """One gradient step of critics, policy and duals, then Polyak averaging of both targets."""
         noise = sample_noise(self.spec, self.hp, self.obs_dim, self.action_dim, self.generator)
-        loss, log_temperatures, metrics = losses(self.nets, self.state(), batch, noise, self.spec, self.hp)
+        loss, log_temperatures, metrics = self.losses(self.nets, self.state(), batch, noise, self.spec, self.hp)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.optimizer.param_groups[1]["params"], self.hp.grad_clip)

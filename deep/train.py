@@ -71,6 +71,7 @@ class RunConfig:
     checkpoint_every: int = 50_000
     buffer_size: int = 1_000_000
     threads: int | None = None
+    compile: bool = False  # torch.compile the update's losses (faster after a ~30-40 s compile)
     # Quick-run knobs (paper values by default): network width, batch size, E-step actions.
     hidden: int = 256
     batch_size: int = 256
@@ -148,7 +149,9 @@ class Run:
             torch.set_num_threads(config.threads)
         self.env = env if env is not None else make_training_env(config)
         obs_dim, action_dim = self.env.observation_space.shape[0], self.env.action_space.shape[0]
-        self.learner = Learner(obs_dim, action_dim, config.target_spec(self.hp), self.hp, config.device, config.seed)
+        self.learner = Learner(
+            obs_dim, action_dim, config.target_spec(self.hp), self.hp, config.device, config.seed, config.compile
+        )
         self.buffer = ReplayBuffer(config.buffer_size, obs_dim, action_dim, self.learner.device)
         self.actor = Actor(self.learner.nets.policy, episode_seed(config.seed, ACTOR_STREAM))
         behaviour = self.actor

@@ -285,22 +285,3 @@ def test_cli_accepts_baselines(algo, tmp_path, monkeypatch):
     monkeypatch.setattr("deep.train.train", lambda config, run_dir, **kw: seen.setdefault("config", config))
     assert main(["train", "walker_walk", "--algo", algo, "--out", str(tmp_path / "run"), "--no-progress"]) == 0
     assert seen["config"].algo == algo
-
-
-@pytest.mark.parametrize(
-    "argv, message",
-    [
-        (["train", "walker_walk", "--algo", "dr", "--risk-cost", "cvar:0.5", "--out", "x"], "--algo ramu only"),
-        (["train", "walker_walk", "--algo", "adv", "--eps", "0.2", "--out", "x"], "--eps/--samples apply"),
-        (["train", "walker_walk", "--algo", "dr-ood", "--samples", "3", "--out", "x"], "--eps/--samples apply"),
-        (["train", "walker_walk", "--algo", "domain-randomization", "--out", "x"], "invalid choice"),
-        (["train", "--resume", "x", "--algo", "adv"], "--algo"),
-    ],
-)
-def test_cli_rejects_bad_baseline_combinations(argv, message, capsys, tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)
-    with pytest.raises(SystemExit) as exit_info:
-        main(argv)
-    assert exit_info.value.code == 2
-    err = capsys.readouterr().err
-    assert message in err and "Traceback" not in err, err

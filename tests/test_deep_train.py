@@ -151,6 +151,12 @@ def test_cli_train_then_evaluate(tmp_path, capsys):
         (["train", "--resume", "does/not/exist"], "no checkpoint.pt"),
         (["evaluate", "does/not/exist"], "not a run directory"),
         (["evaluate", "does/not/exist", "--grid", "0"], "--grid"),
+        # baselines: RAMU-only flags are refused, and --resume reuses the saved algorithm
+        (["train", "walker_walk", "--algo", "dr", "--risk-cost", "cvar:0.5", "--out", "x"], "--algo ramu only"),
+        (["train", "walker_walk", "--algo", "adv", "--eps", "0.2", "--out", "x"], "--eps/--samples apply"),
+        (["train", "walker_walk", "--algo", "dr-ood", "--samples", "3", "--out", "x"], "--eps/--samples apply"),
+        (["train", "walker_walk", "--algo", "domain-randomization", "--out", "x"], "invalid choice"),
+        (["train", "--resume", "x", "--algo", "adv"], "--algo"),
     ],
 )
 def test_bad_flags_give_clear_messages(argv, message, capsys, tmp_path, monkeypatch):
@@ -167,3 +173,37 @@ def test_existing_run_directory_needs_resume(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["train", "cartpole_swingup", "--out", str(tmp_path)])
     assert "--resume" in capsys.readouterr().err
+
+
+def test_compiled_update_equals_the_eager_update():
+    """--compile runs the same ``losses`` through torch.compile: after 3 RAMU updates on the same batches
+    both learners hold the same parameters and duals up to float reassociation."""
+    from test_deep_helpers import random_batch, small_hp
+
+    from deep.learner import Learner, target_spec
+
+    learners = [Learner(3, 2, target_spec("ramu"), small_hp(), "cpu", seed=0, compile=c) for c in (False, True)]
+    assert learners[1].losses is not learners[0].losses
+    for step in range(3):
+        for learner in learners:
+            learner.update(random_batch(16, seed=step))
+    eager, compiled = learners
+    for (name, a), (_, b) in zip(eager.nets.critics.named_parameters(), compiled.nets.critics.named_parameters()):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5, msg=name)
+    for (name, a), (_, b) in zip(eager.nets.policy.named_parameters(), compiled.nets.policy.named_parameters()):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5, msg=name)
+    torch.testing.assert_close(eager.log_alphas, compiled.log_alphas)
+    torch.testing.assert_close(eager.log_temperatures, compiled.log_temperatures, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(eager.metric_sums, compiled.metric_sums, rtol=1e-4, atol=1e-5)
+    # The parameters did move: the comparison is not between two untouched initialisations.
+    fresh = Learner(3, 2, target_spec("ramu"), small_hp(), "cpu", seed=0)
+    assert not torch.allclose(fresh.nets.critics.net.output.bias, eager.nets.critics.net.output.bias)
+
+
+def test_compile_flag_reaches_the_learner(tmp_path, monkeypatch):
+    seen = {}
+    monkeypatch.setattr("deep.train.train", lambda config, run_dir, **kw: seen.setdefault("config", config))
+    assert main(["train", "cartpole_swingup", "--compile", "--out", str(tmp_path / "a"), "--no-progress"]) == 0
+    assert seen.pop("config").compile is True
+    assert main(["train", "cartpole_swingup", "--out", str(tmp_path / "b"), "--no-progress"]) == 0
+    assert seen.pop("config").compile is False
