@@ -4,8 +4,10 @@
     python benchmarks/tabular.py --quick    # small sizes, a smoke run
 
 All timings of one case are interleaved in the same process (sweep, bare, sweep, bare, ...) and the
-median is reported, so the ratios compare like with like. Targets: sweep <= 1.15x bare; >= 1,000x faster
-than the LP route; the dense S = 2,000 sweep reading P at >= 40% of the copy bandwidth.
+median is reported, so the ratios compare like with like. "bare" is the product P_k V alone: BLAS for
+dense models; for sparse ones the faster of scipy's product and the numba CSR product kernel that the
+fused sweep is built on ("bare by" names it). Targets: sweep <= 1.15x bare; >= 1,000x faster than the LP
+route; the dense S = 2,000 sweep reading P at >= 40% of the copy bandwidth.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ import scipy.sparse as sp
 from ramu_ref import wang
 from ramu_ref.risk import _rho_last
 from tabular import _kernels
-from tabular.bellman import check_policy, check_q, policy_values, ramu_bellman, risk_table
+from tabular.bellman import check_policy, check_q, checked_values, policy_values, ramu_bellman, risk_table
 from tabular.mdp import UncertainMDP, model_expectations
 from tabular.robust_lp import robust_bellman_lp
 
@@ -84,50 +86,76 @@ def operator_bytes(mdp: UncertainMDP) -> int:
     return P.data.nbytes + P.indices.nbytes + P.indptr.nbytes if mdp.is_sparse else P.nbytes
 
 
+def numba_product(mdp: UncertainMDP, reduce: bool = False):
+    """The fused sparse sweep's CSR product alone (same blocks, same threading): a second bare baseline.
+
+    reduce=True writes sum_k P_k V, one value per pair, instead of the K expectations: the same reads
+    as the sweep without its risk, a floor for the breakdown (not a baseline: it does not produce P_k V).
+    """
+    P, K = mdp.stacked, mdp.n_models
+    out = np.empty(P.shape[0] // K if reduce else P.shape[0])
+    kernel = _kernels.csr_product[mdp.n_states * mdp.n_actions >= _kernels.PARALLEL_MIN_ROWS]
+    return lambda V: kernel(P.indptr, P.indices, P.data, V, K, reduce, out)
+
+
 def bench_case(name: str, mdp: UncertainMDP, repeats: int, lp_pairs: int, rng) -> dict:
+    """Sweep vs bare: dense bare is the BLAS product; sparse bare is the faster of scipy's product and
+    the numba CSR product kernel, both timed in the same interleaved rounds."""
     S, A = mdp.n_states, mdp.n_actions
     Q = rng.random((S, A))
     pi = np.full((S, A), 1.0 / A)
     V = np.einsum("sa,sa->s", pi, Q)
-    t = interleaved(
-        {
-            "sweep": lambda: ramu_bellman(mdp, Q, pi, G, "cost"),
-            "bare": lambda: model_expectations(mdp, V),
-        },
-        repeats,
-    )
+    fns = {
+        "sweep": lambda: ramu_bellman(mdp, Q, pi, G, "cost"),
+        "bare": lambda: model_expectations(mdp, V),
+    }
+    if mdp.is_sparse:
+        product = numba_product(mdp)
+        fns["bare numba"] = lambda: product(V)
+    t = interleaved(fns, repeats)
+    bare_by = "BLAS" if not mdp.is_sparse else "scipy" if t["bare"] <= t["bare numba"] else "numba"
+    bare = min(t["bare"], t.get("bare numba", np.inf))
     pairs = np.stack([rng.integers(0, S, lp_pairs), rng.integers(0, A, lp_pairs)], axis=1)
     t_lp = timed(lambda: robust_bellman_lp(mdp, Q, pi, G, "cost", pairs=pairs)) / lp_pairs * S * A
     nbytes = operator_bytes(mdp)
     return {
         "case": name,
         "sweep_ms": 1e3 * t["sweep"],
-        "bare_ms": 1e3 * t["bare"],
-        "ratio": t["sweep"] / t["bare"],
+        "bare_ms": 1e3 * bare,
+        "bare_by": bare_by,
+        "ratio": t["sweep"] / bare,
         "lp_s": t_lp,
         "lp_speedup": t_lp / t["sweep"],
         "sweep_GBps": nbytes / t["sweep"] / 1e9,
-        "bare_GBps": nbytes / t["bare"] / 1e9,
+        "bare_GBps": nbytes / bare / 1e9,
         "P_GB": nbytes / 1e9,
     }
 
 
 def breakdown(mdp: UncertainMDP, repeats: int, rng) -> dict[str, float]:
-    """Median ms of each stage of one sweep, and of the numpy reference risk the kernels replace."""
+    """Median ms of each stage of one sparse sweep, the unfused stages it replaces, and the numpy
+    reference risk the kernels replace."""
     S, A, K = mdp.n_states, mdp.n_actions, mdp.n_models
     Q, pi = rng.random((S, A)), np.full((S, A), 1.0 / A)
     V = policy_values(Q, pi)
     X = model_expectations(mdp, V).reshape(S * A, K)
-    table, out = risk_table(mdp, G), np.empty(S * A)
-    kernel = _kernels.risk_rows_order if isinstance(table, tuple) else _kernels.risk_rows_subset
-    args = table if isinstance(table, tuple) else (table,)
+    args = _kernels.table_args(risk_table(mdp, G))
+    P, out, signal = mdp.stacked, np.empty(S * A), mdp.cost.ravel()
+    product, floor = numba_product(mdp), numba_product(mdp, reduce=True)
+    parallel = S * A >= _kernels.PARALLEL_MIN_ROWS
     stages = {
-        "validate Q and pi": lambda: (check_q(mdp, Q), check_policy(mdp, pi)),
-        "V = pi . Q": lambda: policy_values(Q, pi),
-        "P_k V (bare)": lambda: model_expectations(mdp, V),
-        "risk kernel, 1 thread": lambda: kernel[False](X, 1.0, *args, out),
-        "risk kernel, threaded": lambda: kernel[True](X, 1.0, *args, out),
-        "c + gamma * risk": lambda: mdp.cost + mdp.gamma * out.reshape(S, A),
+        "validate + V, fused": lambda: checked_values(mdp, Q, pi, "cost"),
+        "fused kernel (P_k V, risk, c + gamma risk)": lambda: _kernels.sweep_csr[parallel](
+            P.indptr, P.indices, P.data, V, K, 1.0, *args, signal, mdp.gamma, out
+        ),
+        "P_k V (bare) scipy": lambda: model_expectations(mdp, V),
+        "P_k V numba product": lambda: product(V),
+        "P_k V numba, sum_k written (read floor)": lambda: floor(V),
+        "unfused: validate Q and pi": lambda: (check_q(mdp, Q), check_policy(mdp, pi)),
+        "unfused: V = pi . Q": lambda: policy_values(Q, pi),
+        "unfused: risk kernel, 1 thread": lambda: _kernels.risk_rows[False](X, 1.0, *args, out),
+        "unfused: risk kernel, threaded": lambda: _kernels.risk_rows[True](X, 1.0, *args, out),
+        "unfused: c + gamma * risk": lambda: mdp.cost + mdp.gamma * out.reshape(S, A),
         "numpy reference risk": lambda: _rho_last(X, mdp.mu_sak.reshape(S * A, K), G),
     }
     return {name: 1e3 * t for name, t in interleaved(stages, repeats).items()}
@@ -160,19 +188,19 @@ def main() -> None:
     print(
         f"memory bandwidth (numpy copy of {'128 MiB' if args.quick else '1 GiB'}, read+write): {bw / 1e9:.2f} GB/s"
     )
-    header = f"{'case':<44} {'sweep ms':>9} {'bare ms':>9} {'ratio':>6} {'LP s (scaled)':>14} {'LP/sweep':>10} {'sweep GB/s':>10} {'% copy bw':>9}"
+    header = f"{'case':<44} {'sweep ms':>9} {'bare ms':>9} {'bare by':>7} {'ratio':>6} {'LP s (scaled)':>14} {'LP/sweep':>10} {'sweep GB/s':>10} {'% copy bw':>9}"
     print(header)
     print("-" * len(header))
     for name, make in cases:
         mdp = make()
         r = bench_case(name, mdp, args.repeats, args.lp_pairs, rng)
         print(
-            f"{r['case']:<44} {r['sweep_ms']:>9.2f} {r['bare_ms']:>9.2f} {r['ratio']:>6.3f} {r['lp_s']:>14.1f} "
+            f"{r['case']:<44} {r['sweep_ms']:>9.2f} {r['bare_ms']:>9.2f} {r['bare_by']:>7} {r['ratio']:>6.3f} {r['lp_s']:>14.1f} "
             f"{r['lp_speedup']:>10.0f} {r['sweep_GBps']:>10.2f} {100 * r['sweep_GBps'] * 1e9 / bw:>8.0f}%"
         )
         if args.breakdown and mdp.is_sparse:
             for stage, ms in breakdown(mdp, args.repeats, rng).items():
-                print(f"    {stage:<28} {ms:8.2f} ms")
+                print(f"    {stage:<44} {ms:8.2f} ms")
 
 
 if __name__ == "__main__":

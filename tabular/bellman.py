@@ -71,24 +71,69 @@ def greedy_values(Q: np.ndarray, kind: str) -> np.ndarray:
     return Q.max(axis=1) if kind == "reward" else Q.min(axis=1)
 
 
+def checked_values(mdp: UncertainMDP, Q: np.ndarray, policy: np.ndarray | None, kind: str) -> np.ndarray:
+    """V_Q of a sweep, validating Q (and pi) on the way: policy_values, or greedy_values if policy is None.
+
+    Float64 (S, A) arrays take one numba pass that checks and computes together; anything it cannot
+    vouch for (other dtypes or layouts, a bad or borderline entry) goes through check_q / check_policy,
+    which raise the usual errors.
+    """
+    shape = (mdp.n_states, mdp.n_actions)
+    arrays = (Q,) if policy is None else (Q, policy)
+    if shape[1] > 0 and all(
+        type(x) is np.ndarray and x.dtype == np.float64 and x.shape == shape and x.flags.c_contiguous
+        for x in arrays
+    ):
+        V = np.empty(shape[0])
+        mode = 0 if policy is not None else 1 if kind == "reward" else 2
+        # Row sums within a rounding margin of atol are left to check_simplex, which decides exactly.
+        tol = mdp.atol - 1e-12 - 4e-16 * shape[1]
+        kernel = _kernels.checked_values[shape[0] * shape[1] >= _kernels.PARALLEL_MIN_ROWS]
+        if kernel(Q, Q if policy is None else policy, mode, tol, V):
+            return V
+    Q = check_q(mdp, Q)
+    return greedy_values(Q, kind) if policy is None else policy_values(Q, check_policy(mdp, policy))
+
+
 def model_risk(mdp: UncertainMDP, V: np.ndarray, distortion: Distortion, kind: str) -> np.ndarray:
     """rho_{k ~ mu_{s,a}}((P_k V)(s, a)) for costs, rho+ for rewards: (S, A).
 
-    One BLAS/sparse product for all K models, then a numba row kernel with the cached table
-    (`risk_table`); the ramu_ref reference path when no table fits.
+    Dense: one BLAS product for all K models, then a numba row kernel with the cached table
+    (`risk_table`). Sparse: the fused kernel (`_sparse_sweep`). The ramu_ref reference path when no
+    table fits.
     """
     S, A, K = mdp.n_states, mdp.n_actions, mdp.n_models
-    X = model_expectations(mdp, V).reshape(S * A, K)
     sign = 1.0 if kind == "cost" else -1.0
     table = risk_table(mdp, distortion)
-    parallel = S * A >= _kernels.PARALLEL_MIN_ROWS
-    out = np.empty(S * A)
     if table is None:
+        X = model_expectations(mdp, V).reshape(S * A, K)
         return sign * _rho_last(sign * X, mdp.mu_sak.reshape(S * A, K), distortion).reshape(S, A)
-    if isinstance(table, tuple):
-        _kernels.risk_rows_order[parallel](X, sign, *table, out)
-    else:
-        _kernels.risk_rows_subset[parallel](X, sign, table, out)
+    if mdp.is_sparse:
+        return _sparse_sweep(mdp, V, table, sign, np.zeros(S * A), sign)
+    X = model_expectations(mdp, V).reshape(S * A, K)
+    out = np.empty(S * A)
+    _kernels.risk_rows[S * A >= _kernels.PARALLEL_MIN_ROWS](X, sign, *_kernels.table_args(table), out)
+    return out.reshape(S, A)
+
+
+def _sparse_sweep(
+    mdp: UncertainMDP, V: np.ndarray, table, sign: float, signal: np.ndarray, scale: float
+) -> np.ndarray:
+    """signal + scale * rho(sign * P_k V) in one pass over the sparse operator: (S, A).
+
+    Per block of pairs the kernel forms the K expectations from the CSR rows, applies the risk from the
+    table and writes the backup, so the (S*A, K) expectations never reach memory.
+    """
+    S, A, K = mdp.n_states, mdp.n_actions, mdp.n_models
+    V = np.ascontiguousarray(V, dtype=np.float64)
+    if V.shape != (S,):  # the kernel indexes V unchecked
+        raise ValueError(f"V must have shape (S,) = {(S,)}, got {V.shape}")
+    P = mdp.stacked
+    out = np.empty(S * A)
+    _kernels.sweep_csr[S * A >= _kernels.PARALLEL_MIN_ROWS](
+        P.indptr, P.indices, P.data, V, K, sign, *_kernels.table_args(table),
+        np.ascontiguousarray(signal, dtype=np.float64).ravel(), scale, out,
+    )
     return out.reshape(S, A)
 
 
@@ -119,6 +164,11 @@ def risk_table(
 
 def ramu_backup(mdp: UncertainMDP, V: np.ndarray, distortion: Distortion, kind: str) -> np.ndarray:
     """Signal + gamma * model risk of V: the common tail of both Bellman operators, (S, A)."""
+    if mdp.is_sparse:
+        table = risk_table(mdp, distortion)
+        if table is not None:
+            sign = 1.0 if kind == "cost" else -1.0
+            return _sparse_sweep(mdp, V, table, sign, mdp.signal(kind), mdp.gamma * sign)
     return mdp.signal(kind) + mdp.gamma * model_risk(mdp, V, distortion, kind)
 
 
@@ -133,13 +183,13 @@ def ramu_bellman(
         (S, A).
     """
     _check_args(mdp, distortion, kind)
-    return ramu_backup(mdp, policy_values(check_q(mdp, Q), check_policy(mdp, policy)), distortion, kind)
+    return ramu_backup(mdp, checked_values(mdp, Q, policy, kind), distortion, kind)
 
 
 def ramu_bellman_optimal(mdp: UncertainMDP, Q: np.ndarray, distortion: Distortion, kind: str) -> np.ndarray:
     """The optimal-control operator: V_Q = max_a Q for rewards (maximize), min_a Q for costs (minimize)."""
     _check_args(mdp, distortion, kind)
-    return ramu_backup(mdp, greedy_values(check_q(mdp, Q), kind), distortion, kind)
+    return ramu_backup(mdp, checked_values(mdp, Q, None, kind), distortion, kind)
 
 
 def _iterate(mdp, to_values, distortion, kind, tol, max_iter, Q0) -> Evaluation:

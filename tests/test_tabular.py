@@ -221,3 +221,168 @@ def test_sweep_kernels_match_the_reference_risk(K, shared, kind):
     X = model_expectations(mdp, V)
     ref = rr.risk(X, mdp.mu_sak, g) if kind == "cost" else rr.risk_plus(X, mdp.mu_sak, g)
     np.testing.assert_allclose(model_risk(mdp, V, g, kind), ref, rtol=0, atol=1e-12)
+
+
+def fixed_successor_mdp(S, A, K, succ, shared, seed, dense=False):
+    """A sparse MDP built from (cols, probs) with `succ` successors per row, and its independent twin.
+
+    Model 1 repeats model 0 (exact ties between models) and every 7th row of every model has a single
+    successor. Returns the sparse MDP, the dense (K, S, A, S) MDP (if `dense`), and (cols, probs).
+    """
+    rng = np.random.default_rng(seed)
+    rows = S * A
+    cols = rng.integers(0, S, size=(K, rows, succ))
+    probs = rng.random((K, rows, succ))
+    probs[:, ::7, 1:] = 0.0  # single-successor rows
+    probs /= probs.sum(axis=-1, keepdims=True)
+    if K > 1:
+        cols[1], probs[1] = cols[0], probs[0]
+    r = np.repeat(np.arange(rows), succ)
+    models = [sp.csr_array((probs[k].ravel(), (r, cols[k].ravel())), shape=(rows, S)) for k in range(K)]
+    mu = rng.dirichlet(np.ones(K)) if shared else rng.dirichlet(np.ones(K), size=(S, A))
+    if not shared:
+        mu[0, 0] = np.eye(K)[-1]  # zero-probability models
+    reward, cost = rng.normal(size=(S, A)), rng.random((S, A))
+    sparse = UncertainMDP(models, mu, reward, cost, 0.9, np.full(S, 1 / S))
+    twin = None
+    if dense:
+        P = np.stack([m.toarray().reshape(S, A, S) for m in models])
+        twin = UncertainMDP(P, mu, reward, cost, 0.9, np.full(S, 1 / S))
+    return sparse, twin, (cols, probs)
+
+
+def reference_sweep(mdp, cols, probs, V, g, kind):
+    """signal + gamma * rho over models of (P_k V), with P_k V formed by numpy from (cols, probs) alone."""
+    S, A, K = mdp.n_states, mdp.n_actions, mdp.n_models
+    X = np.moveaxis((probs * V[cols]).sum(axis=-1), 0, -1).reshape(S, A, K)
+    risk = rr.risk(X, mdp.mu_sak, g) if kind == "cost" else rr.risk_plus(X, mdp.mu_sak, g)
+    return mdp.signal(kind) + mdp.gamma * risk
+
+
+SWEEP_DISTORTIONS = [rr.wang(0.75), rr.cvar(0.3), rr.expectation()]
+
+
+@pytest.mark.parametrize("g", SWEEP_DISTORTIONS, ids=lambda g: g.name)
+@pytest.mark.parametrize("K", [1, 3, 5, 7])
+@pytest.mark.parametrize("shared", [True, False])
+@pytest.mark.parametrize("kind", ["cost", "reward"])
+@pytest.mark.parametrize("parallel", [False, True])
+def test_fused_sparse_sweep_matches_dense_reference(g, K, shared, kind, parallel, monkeypatch):
+    """The fused sparse kernel (order-code table for shared mu with K <= 6, subset table otherwise; serial
+    and threaded) against the dense twin and a numpy reference, for both operators."""
+    from tabular import _kernels
+
+    if parallel:
+        monkeypatch.setattr(_kernels, "PARALLEL_MIN_ROWS", 1)  # small sweeps take the threaded kernel
+    S, A = 200, 3  # 600 pairs: several blocks, the last one partial
+    sparse, dense, (cols, probs) = fixed_successor_mdp(S, A, K, 4, shared, seed=10 * K + shared, dense=True)
+    rng = np.random.default_rng(K)
+    Q = np.round(rng.normal(size=(S, A)), 1)  # coarse values: ties in P_k V beyond the repeated model
+    pi = rng.dirichlet(np.ones(A), size=S)
+    for got, dense_got, V in [
+        (ramu_bellman(sparse, Q, pi, g, kind), ramu_bellman(dense, Q, pi, g, kind), (pi * Q).sum(1)),
+        (
+            ramu_bellman_optimal(sparse, Q, g, kind),
+            ramu_bellman_optimal(dense, Q, g, kind),
+            Q.max(1) if kind == "reward" else Q.min(1),
+        ),
+    ]:
+        expected = reference_sweep(sparse, cols, probs, V, g, kind)
+        np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(dense_got, expected, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("shared", [True, False])
+@pytest.mark.parametrize("kind", ["cost", "reward"])
+def test_fused_sparse_sweep_threaded_at_the_real_threshold(shared, kind):
+    """A sweep large enough (>= PARALLEL_MIN_ROWS pairs) to take the threaded fused kernel unpatched."""
+    from tabular import _kernels
+
+    S, A, K = 16_500, 4, 5
+    assert S * A >= _kernels.PARALLEL_MIN_ROWS
+    sparse, _, (cols, probs) = fixed_successor_mdp(S, A, K, 3, shared, seed=7)
+    rng = np.random.default_rng(1)
+    Q = np.round(rng.random((S, A)), 1)
+    pi = rng.dirichlet(np.ones(A), size=S)
+    g = rr.wang(0.75)
+    np.testing.assert_allclose(
+        ramu_bellman(sparse, Q, pi, g, kind),
+        reference_sweep(sparse, cols, probs, (pi * Q).sum(1), g, kind),
+        rtol=0,
+        atol=1e-12,
+    )
+
+
+def test_sparse_sweep_without_a_table_takes_the_reference_path():
+    """K = 25 models: no risk table fits, so the sparse sweep falls back to ramu_ref (and stays correct)."""
+    from tabular.bellman import risk_table
+
+    S, A, K = 4, 2, 25
+    sparse, dense, (cols, probs) = fixed_successor_mdp(S, A, K, 3, False, seed=3, dense=True)
+    g = rr.wang(0.75)
+    assert risk_table(sparse, g) is None
+    rng = np.random.default_rng(0)
+    Q, pi = rng.normal(size=(S, A)), rng.dirichlet(np.ones(A), size=S)
+    for kind in ("cost", "reward"):
+        expected = reference_sweep(sparse, cols, probs, (pi * Q).sum(1), g, kind)
+        np.testing.assert_allclose(ramu_bellman(sparse, Q, pi, g, kind), expected, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(ramu_bellman(dense, Q, pi, g, kind), expected, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("sparse", [True, False])
+def test_fused_validation_agrees_with_the_full_checks(sparse):
+    """The one-pass check-and-value kernel accepts exactly what check_q / check_policy accept: other
+    dtypes and layouts give the same sweep, borderline row sums are decided by check_simplex, bad entries
+    raise the usual errors."""
+    mdp, dense, _ = fixed_successor_mdp(30, 3, 4, 3, True, seed=5, dense=True)
+    mdp = mdp if sparse else dense
+    g = rr.wang(0.75)
+    rng = np.random.default_rng(2)
+    Q, pi = rng.normal(size=(30, 3)), rng.dirichlet(np.ones(3), size=30)
+    ref = ramu_bellman(mdp, Q, pi, g, "cost")
+    for Q_alt, pi_alt in [(np.asfortranarray(Q), pi), (Q, np.asfortranarray(pi)), (Q.tolist(), pi.tolist())]:
+        # The fallback forms V with numpy (another summation order): equal up to rounding.
+        np.testing.assert_allclose(ramu_bellman(mdp, Q_alt, pi_alt, g, "cost"), ref, rtol=0, atol=1e-13)
+    Q_int = np.arange(90).reshape(30, 3)
+    np.testing.assert_allclose(
+        ramu_bellman(mdp, Q_int, pi, g, "cost"),
+        ramu_bellman(mdp, Q_int.astype(float), pi, g, "cost"),
+        rtol=1e-14,
+    )
+    np.testing.assert_array_equal(
+        ramu_bellman_optimal(mdp, Q_int, g, "reward"),
+        ramu_bellman_optimal(mdp, Q_int.astype(float), g, "reward"),
+    )
+    edge = pi.copy()
+    edge[4] = [0.5, 0.5 + 0.999 * mdp.atol, 0.0]  # within atol: accepted
+    np.testing.assert_allclose(
+        ramu_bellman(mdp, Q, edge, g, "cost"), ramu_bellman(mdp, Q, np.asfortranarray(edge), g, "cost")
+    )
+    bad = edge.copy()
+    bad[4, 1] += 2 * mdp.atol
+    with pytest.raises(ValueError, match=r"policy \(rows policy\[s, :\]\) must sum to one"):
+        ramu_bellman(mdp, Q, bad, g, "cost")
+    neg = pi.copy()
+    neg[3] = [1.5, -0.5, 0.0]
+    with pytest.raises(ValueError, match="policy .* has negative entries"):
+        ramu_bellman(mdp, Q, neg, g, "cost")
+    for value_ in (np.nan, np.inf):
+        Q_bad = Q.copy()
+        Q_bad[29, 2] = value_
+        with pytest.raises(ValueError, match="Q contains NaN or infinite"):
+            ramu_bellman(mdp, Q_bad, pi, g, "cost")
+        with pytest.raises(ValueError, match="Q contains NaN or infinite"):
+            ramu_bellman_optimal(mdp, Q_bad, g, "reward")
+        pi_bad = pi.copy()
+        pi_bad[0, 0] = value_
+        with pytest.raises(ValueError, match="policy contains NaN or infinite"):
+            ramu_bellman(mdp, Q, pi_bad, g, "cost")
+
+
+def test_sparse_model_risk_refuses_a_wrong_length_V():
+    from tabular.bellman import model_risk, ramu_backup
+
+    sparse, _, _ = fixed_successor_mdp(5, 2, 3, 2, True, seed=0)
+    for fn in (model_risk, ramu_backup):
+        with pytest.raises(ValueError, match=r"V must have shape \(S,\) = \(5,\)"):
+            fn(sparse, np.zeros(4), rr.wang(0.75), "cost")
