@@ -16,17 +16,19 @@ from __future__ import annotations
 
 import argparse
 import gc
+import importlib
 import statistics
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
-from dm_control import suite
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from deep import envs  # noqa: E402
+from deep import envs  # noqa: E402  (first: its GLFW warning filter precedes dm_control's import)
 from deep.envs.tasks import EPISODE_STEPS  # noqa: E402
+
+suite = importlib.import_module("dm_control.suite")
 
 
 def timed(fn) -> float:

@@ -87,10 +87,13 @@ def rows_without_wall_time(path):
                 for r in csv.DictReader(f)]  # fmt: skip
 
 
-def test_resume_after_kill_matches_uninterrupted_run(tmp_path):
+@pytest.mark.parametrize("compile", [False, pytest.param(True, marks=pytest.mark.slow)])
+def test_resume_after_kill_matches_uninterrupted_run(tmp_path, compile):
+    """Also with --compile (slow: compiles the update): the compiled update is as deterministic across
+    a checkpoint as the eager one."""
     config = RunConfig("cartpole_swingup", algo="ramu", steps=350, initial_steps=100, block=50,
                        checkpoint_every=100, seed=3, episode_steps=50, hidden=32, batch_size=32,
-                       action_samples=8, threads=2)  # fmt: skip
+                       action_samples=8, threads=2, compile=compile)  # fmt: skip
     full = train(config, tmp_path / "full", progress=False)
 
     def kill(step):
