@@ -294,6 +294,6 @@ def test_smoke_study_every_algorithm_and_every_task_trains_evaluates_and_reports
 
 @pytest.mark.slow
 def test_whole_smoke_study_trains_evaluates_and_reports(tmp_path):
-    """All 35 runs of the smoke study (about 3.5 minutes on 2 cores at these sizes)."""
+    """All 35 runs of the smoke study (about 95 s on 2 quiet cores at these sizes)."""
     study = smoke_then_report(tmp_path, only=())
     assert len(study.runs()) == 35
