@@ -1,0 +1,31 @@
+"""The benchmark scripts keep running: each at its smallest size, as a user would start it.
+
+They measure speed and assert none (benchmarks/README.md holds the figures); these tests only fail
+when a script breaks, e.g. after an API change in the code it times.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize(
+    "script, args, expected",
+    [
+        ("tabular.py", ["--quick"], ["memory bandwidth", "sparse S=10000", "per-pair mu"]),
+        ("envs.py", ["--repeats", "1", "--tasks", "cartpole_swingup"], ["cartpole_swingup", "cached perturbation switch"]),
+        ("learner.py", ["--repeats", "1", "--updates", "2", "--steps", "100"], ["ramu updates/s", "collect steps/s"]),
+    ],
+)
+def test_benchmark_script_runs(script, args, expected):
+    done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    for text in expected:
+        assert text in done.stdout, (text, done.stdout[-2000:])
