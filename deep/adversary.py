@@ -3,7 +3,8 @@
 With probability ``ADVERSARY_PROBABILITY`` (0.1) per step the executed action is the adversary's
 instead of the agent's. The adversary is a policy of the agent's architecture, trained with the
 same MPO improvement (``learner.mpo_improvement``) to MAXIMISE cost: its E-step values are the
-agent's target cost critic (twin 0, positive sign); one adversary update per ``UPDATE_EVERY`` (10)
+agent's target cost critic with positive sign (``learner.estep_values``; by default the pessimistic
+twin, i.e. the larger cost, as in the reference); one adversary update per ``UPDATE_EVERY`` (10)
 agent updates. The agent itself is the ``safe`` learner, unchanged; evaluation uses only the agent.
 
 Pieces (composed from outside the actor/learner modules):
@@ -22,14 +23,13 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from deep.learner import Hyperparameters, State, mpo_improvement, normalize
-from deep.networks import Critics, GaussianPolicy, polyak_update
+from deep.learner import Hyperparameters, State, estep_values, mpo_improvement, normalize
+from deep.networks import COST, Critics, GaussianPolicy, polyak_update
 from deep.replay import Batch, ReplayBuffer
 
 ADVERSARY_PROBABILITY = 0.1  # per step, the executed action is the adversary's (Tessler et al.'s alpha)
 UPDATE_EVERY = 10  # agent updates per adversary update
 ADVERSARY_METRICS = ("adversary_policy_loss", "adversary_q_cost", "adversary_temperature", "adversary_kl_mean")
-COST = 1  # objective index of the cost in Critics
 
 
 class ActsOnObservations(Protocol):
@@ -89,21 +89,19 @@ def adversary_losses(
 
     Args:
         policy, target_policy: the adversary's online and target policies.
-        target_critics: the agent's target critics; only twin 0 of the cost is used (as the agent's E-step).
+        target_critics: the agent's target critics; the cost objective only, its twins combined as in the
+            agent's E-step (``hp.estep_critic``: pessimistic = the maximum cost, as the reference).
         state: normaliser from the agent's learner; duals, warm starts and bounds of the adversary.
         batch: B replay transitions; action_noise: (N, B, A) standard normal.
     Returns:
         (loss (), solved log temperatures (2,), metrics (len(ADVERSARY_METRICS),)).
     """
-    obs = normalize(batch.obs, state)
-    n_act, (b, d) = action_noise.shape[0], obs.shape
+    obs, dtype = normalize(batch.obs, state), hp.compute_dtype
     with torch.no_grad():
-        mean_target, std_target = target_policy(obs)
+        mean_target, std_target = target_policy(obs, dtype)
         actions = mean_target + std_target * action_noise  # (N, B, A)
-        q_cost = target_critics.first_twins(
-            obs.expand(n_act, b, d).reshape(n_act * b, d), actions.clamp(-1.0, 1.0).reshape(n_act * b, -1)
-        )[COST].view(n_act, b)
-    mean, std = policy(obs)
+    q_cost = estep_values(target_critics, obs, actions, hp, COST)  # (N, B)
+    mean, std = policy(obs, dtype)
     policy_loss, dual_loss, log_temperatures, _, diag = mpo_improvement(
         q_cost, actions, mean_target, std_target, mean, std, state, hp
     )
@@ -134,7 +132,7 @@ class Adversary:
         self.optimizer = torch.optim.Adam([
             {"params": list(self.policy.parameters()), "lr": hp.learning_rate},
             {"params": [self.log_alphas], "lr": hp.dual_learning_rate},
-        ])  # fmt: skip
+        ], fused=True)  # fmt: skip (fused: as the agent's, deep/learner.py)
         self.log_temperatures = torch.zeros(2, **dev)
         self.generator = torch.Generator(self.device).manual_seed(seed)
         self.agent_updates = 0

@@ -1,4 +1,5 @@
-"""Command line: ``ramu train``, ``evaluate``, ``sweep``, ``report`` (also ``python -m deep.cli``).
+"""Command line: ``ramu train``, ``evaluate``, ``video``, ``plot``, ``sweep``, ``report`` (also
+``python -m deep.cli``).
 
 See docs/deep.md and docs/reproduction.md.
 """
@@ -10,7 +11,9 @@ import dataclasses
 import sys
 from pathlib import Path
 
-from deep import envs, report, sweep
+from deep import curves, envs, report, sweep, video
+from deep.learner import PRECISIONS
+from deep.networks import TWINS
 from deep.train import ALGOS, RunConfig
 
 RISK_ALGOS = ("ramu",)  # only these take --risk-reward / --risk-cost
@@ -50,6 +53,16 @@ def _parser() -> argparse.ArgumentParser:
     small.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     small.add_argument("--compile", action="store_true", default=None,
                        help="torch.compile the update (~30-40 s once, then ~1.3x faster updates on CPU)")
+    speed = train.add_argument_group("speed options that change the numbers (recorded in config.json)")
+    speed.add_argument("--precision", choices=sorted(PRECISIONS), default=None,
+                       help="compute dtype of the update's network passes: fp32 (default, reference) or bf16 "
+                       "(mixed precision: float32 weights, Adam, risk, temperature solve and losses)")
+    speed.add_argument("--estep-critic", choices=TWINS, default=None,
+                       help="E-step / CRPO / adversary values: pessimistic twins (default, reference) or twin 0 "
+                       "only (first: half the E-step critic pass)")
+    train.add_argument("--tensorboard", action="store_true", default=None,
+                       help="also write the CSV logs as TensorBoard events in DIR/tensorboard (pip install "
+                       "'ramu[tensorboard]'); with --resume, turns them on for the rest of the run")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     ev = sub.add_parser("evaluate", help="evaluate a run on the task's test grid")
@@ -64,18 +77,23 @@ def _parser() -> argparse.ArgumentParser:
 
     sweep.add_subcommands(sub)
     report.add_subcommands(sub)
+    video.add_subcommands(sub)
+    curves.add_subcommands(sub)
     return parser
 
 
 def _train_config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> tuple[RunConfig, Path, bool]:
     if args.resume is not None:
-        if args.out is not None or args.task is not None or args.algo is not None:
-            parser.error("--resume DIR takes no TASK, --out or --algo (the run's config.json is reused)")
+        if any(v is not None for v in (args.out, args.task, args.algo, args.precision, args.estep_critic)):
+            parser.error("--resume DIR takes no TASK, --out, --algo, --precision or --estep-critic "
+                         "(the run's config.json is reused)")
         if not (args.resume / "checkpoint.pt").exists():
             parser.error(f"--resume: {args.resume} has no checkpoint.pt to resume from")
         config = RunConfig.load(args.resume)
         if args.steps is not None:
             config = dataclasses.replace(config, steps=args.steps)
+        if args.tensorboard:
+            config = dataclasses.replace(config, tensorboard=True)
         return config, args.resume, True
     if args.task is None or args.out is None:
         parser.error("train needs TASK and --out DIR (or --resume DIR)")

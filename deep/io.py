@@ -11,11 +11,12 @@ from pathlib import Path
 import torch
 
 
-def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
+def atomic_write(path: Path, write: Callable[[Path], None], suffix: str = ".tmp") -> None:
     """Write via ``write(tmp)`` to a temporary file beside ``path``, fsync, then os.replace: readers
-    see the old file or the complete new one, never a half-written one."""
+    see the old file or the complete new one, never a half-written one. ``suffix`` ends the temporary
+    file's name (e.g. ".tmp.mp4" for writers that pick the format from the extension)."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
     os.close(fd)
     try:
         write(Path(tmp))
@@ -29,6 +30,26 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
 
 def atomic_torch_save(obj, path: Path) -> None:
     atomic_write(path, lambda tmp: torch.save(obj, tmp))
+
+
+def load_checkpoint(path: Path) -> dict:
+    """``torch.load`` with ``weights_only=True``: tensors and plain containers (dict, list, tuple, str,
+    numbers) only, so a run directory received from someone else cannot execute code when resumed.
+    Anything else (a pickled object, or a checkpoint written before 2026-12-15, which held numpy
+    arrays) raises ValueError naming the file; nothing in it is run.
+    """
+    import pickle
+
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        first_line = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise ValueError(
+            f"{path}: refusing to load: it holds Python objects other than tensors and plain containers "
+            f"({first_line}). Checkpoints are loaded with weights_only=True, so that a run directory from "
+            "elsewhere cannot run code; checkpoints of versions before 2026-12-15 (numpy arrays inside) "
+            "cannot be resumed by this version."
+        ) from None
 
 
 def atomic_text(text: str, path: Path) -> None:

@@ -15,6 +15,9 @@ calls ``.item()``.
 from __future__ import annotations
 
 import copy
+import ctypes
+import ctypes.util
+import sys
 import warnings
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -24,11 +27,14 @@ import torch
 
 import ramu_ref
 from deep import crpo, mpo
-from deep.networks import Critics, GaussianPolicy, polyak_update
+from deep.networks import TWINS, Critics, GaussianPolicy, polyak_update
 from deep.replay import Batch
-from deep.targets import perturbation_factors, perturbed_next_states, pessimistic, risk_targets
+from deep.targets import perturbation_factors, perturbed_next_states, risk_targets
 
 OBJECTIVES = 2  # reward, cost
+# Compute dtype of the network passes (``--precision``). Parameters, Adam state, risk weights, the
+# temperature solve, KL terms and losses stay float32 in both (networks return float32).
+PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16}
 METRICS = (
     "critic_loss", "policy_loss", "temperature", "penalty_temperature", "weights_kl", "kl_mean", "kl_std",
     "alpha_mean", "alpha_std", "q_reward", "constraint_estimate", "cost_branch",
@@ -56,6 +62,20 @@ class Hyperparameters:
     init_log_alpha_std: float = 1000.0
     obs_std_floor: float = 1e-3
     return_std_floor: float = 1e-2
+    # E-step / CRPO estimate / adversary values: "pessimistic" twins (reference code: min reward,
+    # max cost) or "first" (twin 0 of each objective: half the largest critic pass, not the reference).
+    estep_critic: str = "pessimistic"
+    precision: str = "fp32"  # compute dtype of the network passes: "fp32" or "bf16" (PRECISIONS)
+
+    def __post_init__(self) -> None:
+        if self.estep_critic not in TWINS:
+            raise ValueError(f"estep_critic must be one of {', '.join(TWINS)}, got {self.estep_critic!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+
+    @property
+    def compute_dtype(self) -> torch.dtype:
+        return PRECISIONS[self.precision]
 
 
 @dataclass(frozen=True)
@@ -142,17 +162,40 @@ def critic_targets(
         targets (2, B) for the reward and cost critics; actions (N, B, A) sampled from the target
         policy at the replay states (unclipped); its mean and std (B, A) there.
     """
-    n, (b, d) = noise.factors.shape[0], batch.obs.shape
+    n, (b, d), dtype = noise.factors.shape[0], batch.obs.shape, hp.compute_dtype
     next_obs = normalize(perturbed_next_states(batch.obs, batch.next_obs, noise.factors), state).reshape(n * b, d)
-    mean_t, std_t = nets.target_policy(torch.cat([next_obs, normalize(batch.obs, state)]))
+    mean_t, std_t = nets.target_policy(torch.cat([next_obs, normalize(batch.obs, state)]), dtype)
     next_action = (mean_t[: n * b] + std_t[: n * b] * noise.next_action).clamp(-1.0, 1.0)
     # Both twins of both objectives at the n*B next states, pessimistic side, then the risk measure.
-    next_values = pessimistic(nets.target_critics(next_obs, next_action)).view(OBJECTIVES, n, b)
+    next_values = nets.target_critics.values(next_obs, next_action, "pessimistic", dtype=dtype).view(OBJECTIVES, n, b)
     targets = risk_targets(
         torch.stack([batch.reward, batch.cost]), batch.not_done, next_values, state.risk_weights, hp.gamma
     )
     mean_target, std_target = mean_t[n * b :], std_t[n * b :]
     return targets, mean_target + std_target * noise.action, mean_target, std_target
+
+
+@torch.no_grad()
+def estep_values(
+    target_critics: Critics, obs: torch.Tensor, actions: torch.Tensor, hp: Hyperparameters, objective: int | None = None
+) -> torch.Tensor:
+    """Target-critic values of the N sampled actions per replay state, for the E-step and CRPO's estimate.
+
+    ``hp.estep_critic``: "pessimistic" (the reference code: min over the reward twins, max over the
+    cost twins) or "first" (twin 0 of each objective, as TD3's actor uses Q1: half the work of the
+    update's largest critic pass).
+
+    Args:
+        obs: (B, D) normalised replay states; actions: (N, B, A) unclipped target-policy samples
+        (clipped to [-1, 1] here, as the environment would).
+    Returns:
+        (objectives, N, B), or (N, B) for one ``objective``.
+    """
+    n_act, b = actions.shape[:2]
+    q = target_critics.values(
+        obs, actions.clamp(-1.0, 1.0).reshape(n_act * b, -1), hp.estep_critic, objective, hp.compute_dtype
+    )
+    return q.view(*q.shape[:-1], n_act, b)
 
 
 def mpo_improvement(
@@ -190,18 +233,12 @@ def losses(
     Returns:
         (loss (), solved log temperatures (2,), metrics (len(METRICS),) in METRICS order).
     """
-    obs = normalize(batch.obs, state)
+    obs, dtype = normalize(batch.obs, state), hp.compute_dtype
     targets, actions, mean_target, std_target = critic_targets(nets, state, batch, noise, hp)
-    n_act, (b, d) = actions.shape[0], obs.shape
-    with torch.no_grad():
-        # E-step values of the N*B sampled actions: twin 0 of each objective (as TD3's actor uses
-        # Q1), which halves the largest critic pass of the update.
-        q_actions = nets.target_critics.first_twins(
-            obs.expand(n_act, b, d).reshape(n_act * b, d), actions.clamp(-1.0, 1.0).reshape(n_act * b, -1)
-        ).view(OBJECTIVES, n_act, b)
+    q_actions = estep_values(nets.target_critics, obs, actions, hp)  # (2, N, B)
 
     # Critics: squared error scaled by the running std of discounted returns (reference-code fact).
-    q_online = nets.critics(obs, batch.action)  # (2, 2, B)
+    q_online = nets.critics(obs, batch.action, dtype)  # (2, 2, B)
     scaled_error = (q_online - targets[:, None]) / state.return_std[:, None, None]
     critic_loss = 0.5 * scaled_error.square().mean(dim=(1, 2)).sum()
 
@@ -209,7 +246,7 @@ def losses(
     q_objective, cost_branch, estimate = crpo.select_objective(
         q_actions[0], q_actions[1], spec.budget, spec.constrained
     )
-    mean, std = nets.policy(obs)
+    mean, std = nets.policy(obs, dtype)
     policy_loss, dual_loss, log_temperatures, weights_kl, diag = mpo_improvement(
         q_objective, actions, mean_target, std_target, mean, std, state, hp
     )
@@ -235,8 +272,33 @@ def compiled_losses():
     return torch.compile(losses, dynamic=False)
 
 
+def keep_freed_memory() -> bool:
+    """Ask glibc's malloc to keep freed blocks of up to 32 MiB for reuse instead of unmapping them.
+
+    An update allocates and frees dozens of activation tensors of 1-21 MB (e.g. the E-step's
+    (4, 5120, 256) hidden layers). By default glibc serves such blocks with mmap and returns them
+    on free (or trims the heap), so every update page-faults its working set in again: measured
+    19-24% of the update on CPU (benchmarks/README.md). Setting M_MMAP_THRESHOLD (32 MiB, glibc's
+    maximum) and a large M_TRIM_THRESHOLD makes the process hold on to its peak working set instead
+    (a few hundred MB for the paper's shapes). Process-wide and idempotent; a no-op (False) where the
+    C library is not glibc.
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
+    return bool(mallopt(m_mmap_threshold, 32 * 1024 * 1024)) and bool(mallopt(m_trim_threshold, 2**30))
+
+
 class Learner:
     """Owns the networks, the optimizer (Adam; three parameter groups) and the update's generator.
+
+    Adam is torch's fused implementation (the same algorithm in one kernel per parameter group:
+    4.5 -> 1.1 ms per step for these parameters on 2 CPU cores; benchmarks/README.md).
 
     Args:
         obs_dim, action_dim: task dimensions. spec: targets and objective. hp: hyperparameters.
@@ -248,6 +310,7 @@ class Learner:
         compile: bool = False,
     ) -> None:  # fmt: skip
         self.obs_dim, self.action_dim, self.spec, self.hp = obs_dim, action_dim, spec, hp
+        keep_freed_memory()
         self.losses = compiled_losses() if compile else losses
         self.device = torch.device(device)
         torch.manual_seed(seed)
@@ -264,7 +327,7 @@ class Learner:
             {"params": list(critics.parameters()), "lr": hp.learning_rate},
             {"params": list(policy.parameters()), "lr": hp.learning_rate},
             {"params": [self.log_alphas], "lr": hp.dual_learning_rate},
-        ])  # fmt: skip
+        ], fused=True)  # fmt: skip
         self.obs_mean = torch.zeros(obs_dim, **dev)
         self.obs_std = torch.ones(obs_dim, **dev)
         self.return_std = torch.ones(OBJECTIVES, **dev)

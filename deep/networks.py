@@ -20,12 +20,16 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from deep.targets import pessimistic
+
 HIDDEN = 256  # width of each of the 3 hidden layers (paper Table 5)
 INIT_STD = 0.3  # initial policy standard deviation (spec: Policy)
 MIN_STD = 1e-4  # floor of the policy standard deviation (spec: 1e-3 or smaller)
 # softplus(raw + offset) + MIN_STD equals INIT_STD at raw = 0.
 _STD_OFFSET = math.log(math.expm1(INIT_STD - MIN_STD))
 ALL = slice(None)
+REWARD, COST = 0, 1  # objective indices of Critics
+TWINS = ("pessimistic", "first")  # how Critics.values combines the twins
 LAYER_NORM_EPS = 1e-5  # F.layer_norm's default
 
 
@@ -51,23 +55,67 @@ class MlpParams(NamedTuple):
     norm_bias: torch.Tensor
 
 
-def mlp_forward(params: MlpParams, x: torch.Tensor) -> torch.Tensor:
+def mlp_forward(
+    params: MlpParams, x: torch.Tensor, dtype: torch.dtype | None = None, rows: torch.Tensor | None = None
+) -> torch.Tensor:
     """Linear -> LayerNorm -> tanh, then (Linear -> ELU) x 2, then Linear, for every member at once.
 
     Ensemble tensors (E, in, out): x (R, in) shared by all members, or (E, R, in) -> (E, R, out).
     Single-network tensors (``single(params)``: weights (in, out)): x (R, in) -> (R, out) with plain
     ``addmm``, which the actor uses for its one-row calls. A pure function of the tensors, so the
     learner (module parameters) and the actor (a per-block snapshot) run the same code.
+
+    ``rows`` (R, in_r) (or (E, R, in_r)) completes a split input: row r of the network's input is
+    [x[r % R0], rows[r]] with x (R0, in - in_r) and R a multiple of R0. The first layer is then
+    x W_x + rows W_r, so x's part is computed once for the R / R0 rows that share it (the critics'
+    input is [state, action]; in the E-step N actions share each state).
+
+    ``dtype`` is the compute dtype (``--precision``): with ``torch.bfloat16`` the parameters are cast
+    from their float32 masters (autograd sends float32 gradients back to them) and the matmuls and
+    activations run in bf16 (LayerNorm's statistics accumulate in float32 inside the kernel); the
+    output is always float32, so everything downstream of a network (risk, E-step, losses) is float32.
     """
+    if dtype is not None and dtype != x.dtype:
+        params, x = cast(params, dtype), x.to(dtype)
+        rows = None if rows is None else rows.to(dtype)
     (w0, b0), *hidden, (w_out, b_out) = params.layers
-    if w0.dim() == 3 and x.dim() == 2:  # the same rows for every member (e.g. critic inputs)
+    members = w0.dim() == 3
+    if members and x.dim() == 2:  # the same rows for every member (e.g. critic inputs)
         x = x.expand(w0.shape[0], -1, -1)
-    linear = torch.baddbmm if w0.dim() == 3 else torch.addmm
-    h = F.layer_norm(linear(b0, x, w0), (w0.shape[-1],), eps=LAYER_NORM_EPS)
-    h = torch.tanh(torch.addcmul(params.norm_bias, h, params.norm_weight))
+    linear = torch.baddbmm if members else torch.addmm
+    if rows is None:
+        h = linear(b0, x, w0)
+    else:
+        split, shared = x.shape[-1], x.shape[-2]
+        per_row = torch.matmul(rows.unflatten(-2, (-1, shared)), w0[..., split:, :].unsqueeze(-3))  # (.., R/R0, R0, H)
+        h = (per_row + linear(b0, x, w0[..., :split, :]).unsqueeze(-3)).flatten(-3, -2)
+    h = F.layer_norm(h, (w0.shape[-1],), eps=LAYER_NORM_EPS)
+    h = tanh(torch.addcmul(params.norm_bias, h, params.norm_weight))
     for w, b in hidden:
         h = F.elu(linear(b, h, w))
-    return linear(b_out, h, w_out)
+    return linear(b_out, h, w_out).float()
+
+
+def tanh(x: torch.Tensor) -> torch.Tensor:
+    """tanh(x), with faster routes for bf16 on the CPU, where torch's bf16 tanh runs ~5x slower than
+    its float32 one (4.5 vs 0.9 ms on 5.2M values, benchmarks/README.md). Eager: computed in float32 and
+    rounded once to bf16 (the exact bf16 rounding of float32 tanh). Under ``torch.compile``, where
+    Inductor's tanh is slow in both dtypes: tanh|x| = -expm1(-2|x|) / (2 + expm1(-2|x|)) with x's sign,
+    which Inductor vectorizes; its absolute error <= 2e-7 (Inductor's expm1 is exp - 1), far below
+    bf16's resolution (tests/test_deep_precision.py). float32, and any dtype on CUDA, take ``torch.tanh``.
+    """
+    if x.dtype != torch.bfloat16 or x.device.type != "cpu":
+        return torch.tanh(x)
+    if torch.compiler.is_compiling():
+        e = torch.expm1(-2.0 * x.abs())
+        return torch.copysign(-e / (2.0 + e), x)
+    return torch.tanh(x.float()).to(x.dtype)
+
+
+def cast(params: MlpParams, dtype: torch.dtype) -> MlpParams:
+    """Every tensor of ``params`` in ``dtype`` (differentiable: gradients flow back in float32)."""
+    to = lambda t: t.to(dtype)  # noqa: E731
+    return MlpParams(tuple((to(w), to(b)) for w, b in params.layers), to(params.norm_weight), to(params.norm_bias))
 
 
 def single(params: MlpParams, member: int = 0) -> MlpParams:
@@ -133,8 +181,10 @@ class EnsembleMLP(nn.Module):
         layers = tuple((layer.weight[members], layer.bias[members]) for layer in (*self.hidden, self.output))
         return MlpParams(layers, self.norm_weight[members], self.norm_bias[members])
 
-    def forward(self, x: torch.Tensor, members: slice = ALL) -> torch.Tensor:
-        return mlp_forward(self.params(members), x)
+    def forward(
+        self, x: torch.Tensor, members: slice = ALL, dtype: torch.dtype | None = None, rows: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        return mlp_forward(self.params(members), x, dtype, rows)
 
 
 def gaussian_head(out: torch.Tensor, action_dim: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -154,33 +204,54 @@ class GaussianPolicy(nn.Module):
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.net = EnsembleMLP(1, obs_dim, 2 * action_dim, output_scale=1e-2, hidden=hidden)
 
-    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """obs (R, obs_dim) normalised -> (mean, std), each (R, action_dim)."""
-        return gaussian_head(self.net(obs)[0], self.action_dim)
+    def forward(self, obs: torch.Tensor, dtype: torch.dtype | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """obs (R, obs_dim) normalised -> (mean, std), each (R, action_dim) in float32 (``dtype``: compute dtype)."""
+        return gaussian_head(self.net(obs, dtype=dtype)[0], self.action_dim)
 
 
 class Critics(nn.Module):
     """Twin Q-networks for each objective in one ensemble: Q(s, a) -> (objectives, 2, R).
 
     Objective 0 is the reward, objective 1 (if present) the cost; members are ordered
-    (objective, twin), so ``FIRST_TWINS`` selects twin 0 of every objective.
+    (objective, twin), so a stride-2 slice selects twin 0 of every objective.
     """
-
-    FIRST_TWINS = slice(None, None, 2)
 
     def __init__(self, obs_dim: int, action_dim: int, objectives: int, hidden: int = HIDDEN) -> None:
         super().__init__()
         self.objectives = objectives
         self.net = EnsembleMLP(2 * objectives, obs_dim + action_dim, 1, hidden=hidden)
 
-    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """obs (R, obs_dim) normalised, action (R, action_dim) in [-1, 1] -> (objectives, 2, R)."""
-        q = self.net(torch.cat([obs, action], dim=-1))
+    def forward(self, obs: torch.Tensor, action: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
+        """obs (R0, obs_dim) normalised, action (R, action_dim) in [-1, 1] -> (objectives, 2, R) float32.
+
+        Row r is Q(obs[r % R0], action[r]): R0 = R for one action per state, or R = N R0 for N actions
+        per state (flattened action-major, (N, R0)), whose state part of the first layer is computed once.
+        """
+        q = self.net(obs, dtype=dtype, rows=action)
         return q.view(self.objectives, 2, -1)
 
-    def first_twins(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """Twin 0 of every objective only (half the work): (R, obs_dim), (R, A) -> (objectives, R)."""
-        return self.net(torch.cat([obs, action], dim=-1), self.FIRST_TWINS)[..., 0]
+    def values(
+        self, obs: torch.Tensor, action: torch.Tensor, twins: str, objective: int | None = None,
+        dtype: torch.dtype | None = None,
+    ) -> torch.Tensor:  # fmt: skip
+        """One value per objective: (R0, obs_dim), (R, A) -> (objectives, R), or (R,) for one ``objective``
+        (rows as in ``forward``).
+
+        ``twins="pessimistic"``: min over the reward twins, max over the cost twins (both twins of each
+        objective are evaluated); ``"first"``: twin 0 of each objective only (half the work).
+        """
+        if twins not in TWINS:
+            raise ValueError(f"twins must be one of {TWINS}, got {twins!r}")
+        first = 0 if objective is None else 2 * objective
+        stop = 2 * self.objectives if objective is None else first + 2
+        members = slice(first, stop, 2 if twins == "first" else 1)
+        q = self.net(obs, members, dtype, rows=action)[..., 0]  # (members, R)
+        if twins == "first":
+            return q if objective is None else q[0]
+        q = q.view(-1, 2, q.shape[-1])  # (objectives, twins, R)
+        if objective is None:
+            return pessimistic(q)
+        return q[0].amax(dim=0) if objective == COST else q[0].amin(dim=0)
 
 
 def polyak_update(target: nn.Module, online: nn.Module, tau: float) -> None:

@@ -36,8 +36,12 @@ class RunningMeanStd:
         return np.maximum(np.sqrt(self.var), floor)
 
     def state_dict(self) -> dict:
-        return {"count": self.count, "mean": self.mean.copy(), "var": self.var.copy()}
+        """Plain containers (float64 values as Python floats, exactly), loadable with weights_only=True."""
+        return {"count": self.count, "mean": self.mean.tolist(), "var": self.var.tolist()}
 
     def load_state_dict(self, state: dict) -> None:
-        self.count, self.mean, self.var = int(state["count"]), state["mean"].copy(), state["var"].copy()
+        shape = self.mean.shape
+        self.count = int(state["count"])
+        self.mean = np.array(state["mean"], dtype=np.float64).reshape(shape)
+        self.var = np.array(state["var"], dtype=np.float64).reshape(shape)
 

@@ -14,7 +14,8 @@ Aggregation (spec deep.md, "Evaluation protocol"); a *variant* is (task, algorit
    Safe RL baseline), both over the test environments they share. The baseline is the "safe" variant
    of the same task with the same axis values, else the "safe" variant with no axis values, else none.
 
-Writes DIR/report/summary.md and summary.csv, and figure3..7 PNGs whose data exist (atomic writes).
+Writes DIR/report/summary.md and summary.csv, figure3..7 PNGs whose data exist and
+learning_curves.png (every variant's training episodes, binned like Figure 3; atomic writes).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from deep import envs
+from deep.curves import budget_for, read_training
 from deep.io import atomic_csv, atomic_text, atomic_write
 from deep.plots import mean_and_half_se
 from deep.study import RunSpec, variant_label
@@ -50,7 +52,8 @@ COMPARISONS = (
      ("dr", "dr-ood")),
     ("figure6_adversarial", "Figure 6: RAMU vs adversarial RL", ("ramu", "adv"), ("adv",)),
 )  # fmt: skip
-CURVE_BINS = 50  # training-curve points per run (Figure 3)
+CURVE_BINS = 50  # training-curve points per run (Figure 3, learning curves)
+LEARNING_CURVES = "learning_curves"  # every variant's training curve, one column per task
 
 Variant = tuple[str, str, tuple]  # (task, algo, ((axis, value), ...))
 
@@ -91,11 +94,6 @@ class Summary:
 
 
 # --- functional core -----------------------------------------------------------------------------
-def budget_for(max_steps: int) -> float:
-    """The cost budget of an evaluation episode of ``max_steps`` steps (B = 100 per 1000 steps)."""
-    return envs.SAFETY_BUDGET * max_steps / envs.EPISODE_STEPS
-
-
 def per_seed_means(evaluation: Iterable[tuple[float, float, float]]) -> dict[float, tuple[float, float]]:
     """One seed's rows (value, reward, cost) -> value -> (mean reward, mean cost) over its episodes."""
     groups: dict[float, list[tuple[float, float]]] = defaultdict(list)
@@ -268,7 +266,8 @@ def plot_test_sweep(curves: Mapping[str, Mapping[str, Sequence[tuple]]], path: P
 
 
 def plot_training(curves: Mapping[str, Mapping[str, Sequence[tuple]]], path: Path, title: str) -> None:
-    """Figure 3: curves[task][label] = binned training rows; budget line on the cost row."""
+    """Figure 3 and the learning curves: curves[task][label] = binned training rows; budget line on the
+    cost row."""
     tasks = sorted(curves, key=task_order)
     fig, axes = _figure(tasks)
     for column, task in enumerate(tasks):
@@ -301,17 +300,14 @@ def axis_curves(
     return dict(curves)
 
 
-def read_training(run_dir: Path) -> list[tuple[int, float, float]]:
-    """(end step, reward, cost) of every training episode in run_dir/episodes.csv."""
-    with open(run_dir / "episodes.csv", newline="") as f:
-        return [(int(r["step"]), float(r["reward"]), float(r["cost"])) for r in csv.DictReader(f)]
-
-
-def training_curves(groups: Mapping[Variant, Sequence[RunResult]], axis: str) -> dict[str, dict[str, list]]:
-    """Figure 3: task -> variant label -> binned training rows of the variants sweeping ``axis``."""
+def training_curves(
+    groups: Mapping[Variant, Sequence[RunResult]], axis: str | None = None
+) -> dict[str, dict[str, list]]:
+    """task -> variant label -> binned training rows (training_rows, every seed of the variant) of the
+    variants sweeping ``axis`` (Figure 3), or of every variant when ``axis`` is None (learning curves)."""
     curves: dict[str, dict[str, list]] = defaultdict(dict)
     for (task, algo, axes), results in sorted(groups.items(), key=lambda kv: (kv[0][1], kv[0][2])):
-        if axis in dict(axes):
+        if axis is None or axis in dict(axes):
             curves[task][figure_label(algo, axes)] = [
                 row for r in results for row in training_rows(task, r.seed, read_training(r.run_dir), r.steps)
             ]  # fmt: skip
@@ -342,6 +338,9 @@ def draw_figures(groups: Mapping[Variant, Sequence[RunResult]], out: Path) -> tu
         written.append("figure3_safety_coeff.png")
     else:
         skipped.append("figure3_safety_coeff: no finished run with a safety_coeff axis (study safety-coeff)")
+    plot_training(training_curves(groups), out / f"{LEARNING_CURVES}.png",
+                  "Learning curves: training episodes, mean over seeds +- half a standard error")  # fmt: skip
+    written.append(f"{LEARNING_CURVES}.png")
     return written, skipped
 
 

@@ -17,7 +17,9 @@ env's generator, reseeded by each episode's reset seed, so resume stays exact); 
 
 Run directory: config.json (the RunConfig, plus the derived training ``randomization``), episodes.csv,
 blocks.csv, checkpoint.pt (full state, for --resume), policy.pt (the agent's policy + observation
-normaliser, for ``ramu evaluate``; never the adversary).
+normaliser, for ``ramu evaluate``; never the adversary), training.png (the learning curve, redrawn
+as training goes: deep/curves.py) and, with ``tensorboard``, tensorboard/ (the CSVs as TensorBoard
+events: deep/board.py).
 """
 
 from __future__ import annotations
@@ -35,10 +37,11 @@ import torch
 from tqdm import tqdm
 
 import ramu_ref
-from deep import adversary, crpo, envs
+from deep import adversary, board, crpo, curves, envs
 from deep.actor import Actor, Collector, episode_seed
-from deep.io import CsvLog, atomic_text, atomic_torch_save
-from deep.learner import METRICS, Hyperparameters, Learner, TargetSpec, target_spec
+from deep.io import CsvLog, atomic_text, atomic_torch_save, load_checkpoint
+from deep.learner import METRICS, PRECISIONS, Hyperparameters, Learner, TargetSpec, target_spec
+from deep.networks import TWINS
 from deep.normalizer import RunningMeanStd
 from deep.replay import ReplayBuffer
 
@@ -72,11 +75,14 @@ class RunConfig:
     buffer_size: int = 1_000_000
     threads: int | None = None
     compile: bool = False  # torch.compile the update's losses (faster after a ~30-40 s compile)
+    precision: str = "fp32"  # compute dtype of the update's network passes: fp32 (reference) or bf16
+    estep_critic: str = "pessimistic"  # E-step / CRPO twins: pessimistic (reference) or first (faster)
     # Quick-run knobs (paper values by default): network width, batch size, E-step actions.
     hidden: int = 256
     batch_size: int = 256
     action_samples: int = 20
     episode_steps: int = 1000  # truncate episodes earlier (time limit, not terminal) for quick runs
+    tensorboard: bool = False  # also write the CSV logs as TensorBoard events (deep/board.py)
 
     def validate(self) -> RunConfig:
         """Raise ValueError with a readable message for any invalid field; return self."""
@@ -100,6 +106,8 @@ class RunConfig:
             raise ValueError(f"--initial-steps must be >= 0, got {self.initial_steps}")
         if self.episode_steps > envs.EPISODE_STEPS:
             raise ValueError(f"--episode-steps must be <= {envs.EPISODE_STEPS}, got {self.episode_steps}")
+        if self.tensorboard and not board.available():
+            raise ValueError(f"--tensorboard needs the tensorboard package: {board.INSTALL_HINT}")
         if self.action_samples < 2:
             raise ValueError(f"--action-samples must be >= 2, got {self.action_samples}")
         if self.threads is not None and self.threads < 1:
@@ -108,6 +116,10 @@ class RunConfig:
             raise ValueError(f"--safety-coeff must lie in [0, 1], got {self.safety_coeff}")
         if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
             raise ValueError(f"--device must be cpu or cuda, got {self.device!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+        if self.estep_critic not in TWINS:
+            raise ValueError(f"--estep-critic must be one of {', '.join(TWINS)}, got {self.estep_critic!r}")
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise ValueError("--device cuda requested but torch sees no CUDA device")
         return self
@@ -123,7 +135,10 @@ class RunConfig:
         return {**asdict(self), "randomization": self.randomization()}
 
     def hyperparameters(self) -> Hyperparameters:
-        return Hyperparameters(hidden=self.hidden, batch_size=self.batch_size, action_samples=self.action_samples)
+        return Hyperparameters(
+            hidden=self.hidden, batch_size=self.batch_size, action_samples=self.action_samples,
+            estep_critic=self.estep_critic, precision=self.precision,
+        )  # fmt: skip
 
     def target_spec(self, hp: Hyperparameters) -> TargetSpec:
         budget = crpo.discounted_budget(envs.SAFETY_BUDGET, envs.EPISODE_STEPS, hp.gamma)
@@ -136,6 +151,8 @@ class RunConfig:
         if not path.exists():
             raise ValueError(f"{run_dir} is not a run directory (no config.json)")
         data = json.loads(path.read_text())
+        # Runs from before the option used twin 0 in the E-step: a resume continues them as they were.
+        data.setdefault("estep_critic", "first")
         known = {f.name for f in fields(cls)}
         return cls(**{k: v for k, v in data.items() if k in known})
 
@@ -192,7 +209,7 @@ class Run:
             "obs_stats": self.obs_stats.state_dict(),
             "return_stats": self.return_stats.state_dict(),
             "collector": {"episode": c.episode, "step": c.step, "actor_generator": self.actor.generator.get_state()},
-            "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()},  # noqa: NPY002
+            "rng": {"python": random.getstate(), "numpy": numpy_rng_state(), "torch": torch.get_rng_state()},
             "log_sizes": log_sizes,
             **({} if self.adversary is None else {"adversary": {
                 "learner": self.adversary.state_dict(), "mixing": self.mixed_actor.state_dict(),
@@ -213,7 +230,7 @@ class Run:
             self.mixed_actor.load_state_dict(state["adversary"]["mixing"])
             self.adversary_actor.generator.set_state(state["adversary"]["actor_generator"])
         random.setstate(state["rng"]["python"])
-        np.random.set_state(state["rng"]["numpy"])  # noqa: NPY002
+        set_numpy_rng_state(state["rng"]["numpy"])
         torch.set_rng_state(state["rng"]["torch"])
         self.last_checkpoint = self.step
 
@@ -263,6 +280,17 @@ class Run:
         return due and self.collector.at_episode_start
 
 
+def numpy_rng_state() -> tuple:
+    """numpy's legacy global RNG state with its key array as a list (plain containers only)."""
+    name, keys, pos, has_gauss, cached = np.random.get_state()  # noqa: NPY002
+    return name, keys.tolist(), pos, has_gauss, cached
+
+
+def set_numpy_rng_state(state: tuple) -> None:
+    name, keys, pos, has_gauss, cached = state
+    np.random.set_state((name, np.asarray(keys, dtype=np.uint32), pos, has_gauss, cached))  # noqa: NPY002
+
+
 def make_training_env(config: RunConfig) -> gym.Env:
     """The task's training env; dr/dr-ood re-draw their parameter at every reset (never repeating, so
     a 1-model cache: each cached model holds ~12.6 MB)."""
@@ -270,14 +298,6 @@ def make_training_env(config: RunConfig) -> gym.Env:
     if randomization is None:
         return envs.make(config.task, safety_coeff=config.safety_coeff)
     return envs.make(config.task, safety_coeff=config.safety_coeff, randomization=randomization, cache_size=1)
-
-
-def _tensorboard(run_dir: Path):
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:  # TensorBoard is optional
-        return None
-    return SummaryWriter(str(run_dir / "tensorboard"))
 
 
 def train(
@@ -295,7 +315,7 @@ def train(
     run = Run(config, env)
     logs = {"episodes": run_dir / "episodes.csv", "blocks": run_dir / "blocks.csv"}
     if resume:
-        state = torch.load(run_dir / "checkpoint.pt", weights_only=False, map_location="cpu")
+        state = load_checkpoint(run_dir / "checkpoint.pt")
         run.load_state_dict(state)
         for name, path in logs.items():
             CsvLog.truncate(path, state["log_sizes"][name])
@@ -305,10 +325,17 @@ def train(
     atomic_text(json.dumps(config.record(), indent=2) + "\n", run_dir / "config.json")
     episode_log = CsvLog(logs["episodes"], EPISODE_FIELDS)
     block_log = CsvLog(logs["blocks"], ADV_BLOCK_FIELDS if config.algo == "adv" else BLOCK_FIELDS)
-    board = _tensorboard(run_dir)
+    events = board.BoardLog(run_dir, {"episode": logs["episodes"], "block": logs["blocks"]}) \
+        if config.tensorboard else None  # fmt: skip
+    plot = curves.TrainingPlot(run_dir, config)
     started = time.time()
     bar = tqdm(total=config.steps, initial=run.step, unit="step", disable=not progress, dynamic_ncols=True)
     postfix: dict[str, str] = {}
+
+    def log_row(log: CsvLog, prefix: str, row: dict) -> None:
+        log.write(row)
+        if events is not None:
+            events.add(prefix, row)
 
     def on_step(episode) -> None:
         bar.update(1)
@@ -321,14 +348,9 @@ def train(
             episodes, block = run.run_block(on_step)
             wall = time.time() - started
             for ep in episodes:
-                episode_log.write({"episode": ep.index, "step": ep.end_step, "reward": ep.reward, "cost": ep.cost,
-                                   "length": ep.length, "wall_time": wall})  # fmt: skip
-                if board is not None:
-                    board.add_scalars("episode", {"reward": ep.reward, "cost": ep.cost}, ep.end_step)
-            block_log.write({**block, "wall_time": wall})
-            if board is not None and block["updates"]:
-                for k in METRICS:
-                    board.add_scalar(f"update/{k}", block[k], run.step)
+                log_row(episode_log, "episode", {"episode": ep.index, "step": ep.end_step, "reward": ep.reward,
+                                                 "cost": ep.cost, "length": ep.length, "wall_time": wall})  # fmt: skip
+            log_row(block_log, "block", {**block, "wall_time": wall})
             if block["updates"]:
                 postfix["upd/s"] = f"{block['updates_per_s']:.1f}"
                 bar.set_postfix(postfix, refresh=False)
@@ -337,13 +359,15 @@ def train(
                 atomic_torch_save(run.state_dict(sizes), run_dir / "checkpoint.pt")
                 atomic_torch_save(run.policy_state(), run_dir / "policy.pt")
                 run.last_checkpoint = run.step
+            plot.update()  # training.png, at most once per block and per PLOT_EVERY_SECONDS
             if on_block is not None:
                 on_block(run.step)
         atomic_torch_save(run.policy_state(), run_dir / "policy.pt")
+        plot.update(force=True)
     finally:
         bar.close()
         episode_log.close()
         block_log.close()
-        if board is not None:
-            board.close()
+        if events is not None:
+            events.close()
     return run

@@ -101,12 +101,13 @@ def test_adv_run_stores_executed_actions_and_logs_the_fraction(tmp_path):
 class LinearCostCritics(Critics):
     """Critics whose target cost is Q_c(s, a) = 5 a_0 (and reward Q_r = -5 a_0): high cost at a = +1."""
 
-    def forward(self, obs, action):
+    def forward(self, obs, action, dtype=None):
         q = torch.stack([-5.0 * action[..., 0], 5.0 * action[..., 0]])
         return q[:, None].expand(2, 2, -1)
 
-    def first_twins(self, obs, action):
-        return torch.stack([-5.0 * action[..., 0], 5.0 * action[..., 0]])
+    def values(self, obs, action, twins, objective=None, dtype=None):
+        q = torch.stack([-5.0 * action[..., 0], 5.0 * action[..., 0]])
+        return q if objective is None else q[objective]
 
 
 def fixed_batch(b: int = 64, obs_dim: int = 3, action_dim: int = 2) -> Batch:

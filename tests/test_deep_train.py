@@ -87,13 +87,17 @@ def rows_without_wall_time(path):
                 for r in csv.DictReader(f)]  # fmt: skip
 
 
-@pytest.mark.parametrize("compile", [False, pytest.param(True, marks=pytest.mark.slow)])
-def test_resume_after_kill_matches_uninterrupted_run(tmp_path, compile):
-    """Also with --compile (slow: compiles the update): the compiled update is as deterministic across
-    a checkpoint as the eager one."""
+@pytest.mark.parametrize(
+    "compile, precision",
+    [(False, "fp32"), (False, "bf16"), pytest.param(True, "fp32", marks=pytest.mark.slow),
+     pytest.param(True, "bf16", marks=pytest.mark.slow)],
+)  # fmt: skip
+def test_resume_after_kill_matches_uninterrupted_run(tmp_path, compile, precision):
+    """Also with --compile (slow: compiles the update) and in bf16: each setting is as deterministic
+    across a checkpoint as the eager float32 update."""
     config = RunConfig("cartpole_swingup", algo="ramu", steps=350, initial_steps=100, block=50,
                        checkpoint_every=100, seed=3, episode_steps=50, hidden=32, batch_size=32,
-                       action_samples=8, threads=2, compile=compile)  # fmt: skip
+                       action_samples=8, threads=2, compile=compile, precision=precision)  # fmt: skip
     full = train(config, tmp_path / "full", progress=False)
 
     def kill(step):
@@ -160,6 +164,9 @@ def test_cli_train_then_evaluate(tmp_path, capsys):
         (["train", "walker_walk", "--algo", "dr-ood", "--samples", "3", "--out", "x"], "--eps/--samples apply"),
         (["train", "walker_walk", "--algo", "domain-randomization", "--out", "x"], "invalid choice"),
         (["train", "--resume", "x", "--algo", "adv"], "--algo"),
+        (["train", "cartpole_swingup", "--precision", "fp16", "--out", "x"], "invalid choice"),
+        (["train", "cartpole_swingup", "--estep-critic", "min", "--out", "x"], "invalid choice"),
+        (["train", "--resume", "x", "--precision", "bf16"], "--precision"),
     ],
 )
 def test_bad_flags_give_clear_messages(argv, message, capsys, tmp_path, monkeypatch):
@@ -178,14 +185,23 @@ def test_existing_run_directory_needs_resume(tmp_path, capsys):
     assert "--resume" in capsys.readouterr().err
 
 
-def test_compiled_update_equals_the_eager_update():
+@pytest.mark.parametrize("estep_critic", ["pessimistic", "first"])
+def test_compiled_update_equals_the_eager_update(estep_critic):
     """--compile runs the same ``losses`` through torch.compile: after 3 RAMU updates on the same batches
-    both learners hold the same parameters and duals up to float reassociation."""
+    both learners hold the same parameters and duals up to float reassociation.
+
+    40 temperature iterations: the first update's solve starts cold (log eta = 0) and with the default
+    20 it is only just converged on this tiny problem, so a rounding difference between eager and
+    compiled E-step values can stop the two solves at points 3e-4 apart in log eta (measured, with
+    pessimistic twins), which the M-step then carries into the policy (4e-5 in a weight). Converged
+    solves agree to ~1e-7, which is what this test is about.
+    """
     from test_deep_helpers import random_batch, small_hp
 
     from deep.learner import Learner, target_spec
 
-    learners = [Learner(3, 2, target_spec("ramu"), small_hp(), "cpu", seed=0, compile=c) for c in (False, True)]
+    hp = small_hp(estep_critic=estep_critic, temperature_iterations=40)
+    learners = [Learner(3, 2, target_spec("ramu"), hp, "cpu", seed=0, compile=c) for c in (False, True)]
     assert learners[1].losses is not learners[0].losses
     for step in range(3):
         for learner in learners:
@@ -199,14 +215,47 @@ def test_compiled_update_equals_the_eager_update():
     torch.testing.assert_close(eager.log_temperatures, compiled.log_temperatures, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(eager.metric_sums, compiled.metric_sums, rtol=1e-4, atol=1e-5)
     # The parameters did move: the comparison is not between two untouched initialisations.
-    fresh = Learner(3, 2, target_spec("ramu"), small_hp(), "cpu", seed=0)
+    fresh = Learner(3, 2, target_spec("ramu"), hp, "cpu", seed=0)
     assert not torch.allclose(fresh.nets.critics.net.output.bias, eager.nets.critics.net.output.bias)
 
 
-def test_compile_flag_reaches_the_learner(tmp_path, monkeypatch):
+@pytest.mark.parametrize(
+    "flags, field, value, default",
+    [(["--compile"], "compile", True, False), (["--tensorboard"], "tensorboard", True, False),
+     (["--precision", "bf16"], "precision", "bf16", "fp32"),
+     (["--estep-critic", "first"], "estep_critic", "first", "pessimistic")],
+)  # fmt: skip
+def test_train_flags_reach_the_config(tmp_path, monkeypatch, flags, field, value, default):
     seen = {}
     monkeypatch.setattr("deep.train.train", lambda config, run_dir, **kw: seen.setdefault("config", config))
-    assert main(["train", "cartpole_swingup", "--compile", "--out", str(tmp_path / "a"), "--no-progress"]) == 0
-    assert seen.pop("config").compile is True
+    assert main(["train", "cartpole_swingup", *flags, "--out", str(tmp_path / "a"), "--no-progress"]) == 0
+    assert getattr(seen.pop("config"), field) == value
     assert main(["train", "cartpole_swingup", "--out", str(tmp_path / "b"), "--no-progress"]) == 0
-    assert seen.pop("config").compile is False
+    assert getattr(seen.pop("config"), field) == default
+
+
+class Exploit:
+    """A pickled object whose unpickling would run code (here: create a marker file)."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_resume_refuses_a_checkpoint_holding_a_foreign_object(tmp_path, capsys):
+    """Checkpoints load with weights_only=True: a run directory from elsewhere cannot run code."""
+    config = RunConfig("cartpole_swingup", algo="safe", steps=100, initial_steps=100, block=50,
+                       checkpoint_every=100, episode_steps=50, hidden=16, batch_size=16, action_samples=4)  # fmt: skip
+    train(config, tmp_path, progress=False)
+    state = torch.load(tmp_path / "checkpoint.pt", weights_only=True)  # ours loads safely
+    marker = tmp_path / "pwned"
+    state["extra"] = Exploit(marker)
+    torch.save(state, tmp_path / "checkpoint.pt")
+    with pytest.raises(SystemExit) as exit_info:
+        main(["train", "--resume", str(tmp_path), "--no-progress"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "checkpoint.pt: refusing to load" in err and "weights_only" in err and "Traceback" not in err, err
+    assert not marker.exists()  # the object's code never ran

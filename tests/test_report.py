@@ -90,7 +90,7 @@ def test_summary_matches_the_hand_computed_example(tmp_path):
     markdown = (tmp_path / "report" / "summary.md").read_text()
     assert "| cartpole_swingup | ramu | 2 | 3 | 100.0 | 150.0 | 0.692 | 50.0 | 100 |" in markdown
     assert "| cartpole_swingup | safe | 2 | 3 | 66.7 | 216.7 | 1.000 | 73.3 | 100 |" in markdown
-    assert result["figures"] == ["figure4_ramu_vs_safe.png"]
+    assert result["figures"] == ["figure4_ramu_vs_safe.png", "learning_curves.png"]
     assert (tmp_path / "report" / "figure4_ramu_vs_safe.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert len(result["skipped"]) == 4 and any(
         s.startswith("figure5_domain_randomization") for s in result["skipped"]
@@ -130,7 +130,7 @@ def test_all_figures_drawn_when_their_studies_ran(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "skipped" not in out
     names = ("figure3_safety_coeff", "figure4_ramu_vs_safe", "figure5_domain_randomization", "figure6_adversarial",
-             "figure7_eps")  # fmt: skip
+             "figure7_eps", "learning_curves")  # fmt: skip
     for name in names:
         assert (tmp_path / "all" / f"{name}.png").stat().st_size > 10_000
     rows = read_summary(tmp_path / "all" / "summary.csv")

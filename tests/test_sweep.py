@@ -275,7 +275,11 @@ def smoke_then_report(tmp_path, only):
     assert written["runs"] == len(outcomes)
     ran = {(spec.task, spec.algo) for spec in study.runs() if not only or spec.run_id in only}
     assert {(s.task, s.algo) for s in written["summary"]} == ran
-    assert {"figure4_ramu_vs_safe.png", "figure5_domain_randomization.png", "figure6_adversarial.png"} <= set(written["figures"])
+    assert {"figure4_ramu_vs_safe.png", "figure5_domain_randomization.png", "figure6_adversarial.png",
+            "learning_curves.png"} <= set(written["figures"])  # fmt: skip
+    for spec in study.runs():  # every run drew its own learning curve while training
+        if not only or spec.run_id in only:
+            assert (run_dir_of(tmp_path, spec) / "training.png").exists(), spec.run_id
     for s in written["summary"]:  # the Safe RL baseline of every task ran, so every row is normalized
         assert s.normalized_reward is not None, s
     return study

@@ -1,0 +1,159 @@
+"""Learning curves of single runs: RUN_DIR/training.png (drawn as training goes) and ``ramu plot``.
+
+A curve is the run's episodes.csv: per finished training episode its end step, total reward and total
+cost, drawn raw (thin) and smoothed by a trailing mean over the last ``SMOOTH_EPISODES`` episodes
+(solid), reward on top, cost below with the budget as a dotted line. ``ramu report`` draws the
+across-seed learning curves of a sweep's variants (deep/report.py); this module is one run at a time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from deep import envs
+from deep.io import atomic_write
+from deep.plots import plt  # pyplot, with deep.plots' Agg backend
+
+SMOOTH_EPISODES = 10  # trailing window of the smoothed curve
+PLOT_EVERY_SECONDS = 30.0  # training.png is redrawn at a block end at most this often (and at the end)
+TRAINING_PLOT = "training.png"
+
+
+@dataclass(frozen=True)
+class Curve:
+    """One run's training curve, all arrays of shape (episodes,): end step, totals, smoothed totals."""
+
+    steps: np.ndarray
+    reward: np.ndarray
+    cost: np.ndarray
+    reward_smooth: np.ndarray
+    cost_smooth: np.ndarray
+
+
+# --- functional core -----------------------------------------------------------------------------
+def budget_for(max_steps: int) -> float:
+    """The cost budget of an episode of ``max_steps`` steps (B = 100 per 1000 steps)."""
+    return envs.SAFETY_BUDGET * max_steps / envs.EPISODE_STEPS
+
+
+def trailing_mean(x: np.ndarray, window: int) -> np.ndarray:
+    """(n,) -> (n,): element i is the mean of x[max(0, i - window + 1) : i + 1]."""
+    if window < 1:
+        raise ValueError(f"window must be >= 1, got {window}")
+    x = np.asarray(x, dtype=float)
+    sums = np.concatenate(([0.0], np.cumsum(x)))
+    i = np.arange(1, len(x) + 1)
+    start = np.maximum(i - window, 0)
+    return (sums[i] - sums[start]) / (i - start)
+
+
+def curve(episodes: Sequence[tuple[int, float, float]], window: int = SMOOTH_EPISODES) -> Curve:
+    """Episodes (end step, reward, cost), in log order -> the plotted series."""
+    data = np.asarray(episodes, dtype=float).reshape(-1, 3)
+    reward, cost = data[:, 1], data[:, 2]
+    return Curve(data[:, 0].astype(np.int64), reward, cost, trailing_mean(reward, window),
+                 trailing_mean(cost, window))  # fmt: skip
+
+
+# --- figures -------------------------------------------------------------------------------------
+def plot_curves(curves: Mapping[str, Curve], path: Path, budgets: Sequence[float], title: str = "") -> None:
+    """Reward (top) and cost (bottom) vs environment steps for each labelled curve; raw thin, smoothed
+    solid; a dotted line per budget; PNG written atomically."""
+    fig, (ax_reward, ax_cost) = plt.subplots(2, 1, sharex=True, figsize=(6.4, 5.6))
+    for label, c in curves.items():
+        for ax, raw, smooth in ((ax_reward, c.reward, c.reward_smooth), (ax_cost, c.cost, c.cost_smooth)):
+            (line,) = ax.plot(c.steps, smooth, linewidth=1.6, label=label)
+            ax.plot(c.steps, raw, color=line.get_color(), linewidth=0.7, alpha=0.35)
+    for i, budget in enumerate(sorted(set(budgets))):
+        ax_cost.axhline(budget, color="black", linestyle=":", linewidth=1, label="budget" if i == 0 else None)
+    ax_cost.legend(fontsize=8)
+    ax_reward.set_ylabel("episode reward")
+    ax_cost.set_ylabel("episode cost")
+    ax_cost.set_xlabel("environment steps")
+    ax_reward.legend(fontsize=8, title=f"solid: mean of last {SMOOTH_EPISODES} episodes", title_fontsize=7)
+    if title:
+        ax_reward.set_title(title, fontsize=9)
+    fig.tight_layout()
+    atomic_write(Path(path), lambda tmp: fig.savefig(tmp, format="png", dpi=110))
+    plt.close(fig)
+
+
+# --- shell ---------------------------------------------------------------------------------------
+def read_training(run_dir: Path) -> list[tuple[int, float, float]]:
+    """(end step, reward, cost) of every training episode in run_dir/episodes.csv."""
+    with open(Path(run_dir) / "episodes.csv", newline="") as f:
+        return [(int(r["step"]), float(r["reward"]), float(r["cost"])) for r in csv.DictReader(f)]
+
+
+def run_title(config) -> str:
+    """A RunConfig's figure title, e.g. "cartpole_swingup, ramu, seed 0"."""
+    return f"{config.task}, {config.algo}, seed {config.seed}"
+
+
+class TrainingPlot:
+    """RUN_DIR/training.png, redrawn from episodes.csv (called once per block) at most every ``every``
+    seconds and only when episodes were added since it was last drawn; ``update(force=True)`` at the
+    end of training ignores the interval."""
+
+    def __init__(self, run_dir: Path, config, every: float = PLOT_EVERY_SECONDS) -> None:
+        self.run_dir, self.every, self.last, self.drawn = Path(run_dir), every, -math.inf, 0
+        self.budget, self.title = budget_for(config.episode_steps), run_title(config)
+
+    def update(self, force: bool = False) -> bool:
+        """Redraw if due (or forced) and the log has new episodes; returns whether it drew."""
+        if not force and time.monotonic() - self.last < self.every:
+            return False
+        episodes = read_training(self.run_dir)
+        if len(episodes) == self.drawn:  # nothing new (or no finished episode yet)
+            return False
+        plot_curves({"training": curve(episodes)}, self.run_dir / TRAINING_PLOT, [self.budget], self.title)
+        self.last, self.drawn = time.monotonic(), len(episodes)
+        return True
+
+
+def plot_runs(run_dirs: Sequence[Path], out: Path, labels: Sequence[str] | None = None) -> Path:
+    """``ramu plot``: the learning curves of several runs overlaid in one PNG."""
+    from deep.train import RunConfig  # deferred: torch import
+
+    if labels is not None and len(labels) != len(run_dirs):
+        raise ValueError(f"--labels: give one label per run ({len(run_dirs)}), got {len(labels)}")
+    labels = list(labels) if labels is not None else [str(d) for d in run_dirs]
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"--labels must be distinct, got {labels}")
+    curves, budgets = {}, []
+    for label, run_dir in zip(labels, map(Path, run_dirs)):
+        config = RunConfig.load(run_dir)
+        episodes = read_training(run_dir) if (run_dir / "episodes.csv").exists() else []
+        if not episodes:
+            raise ValueError(f"{run_dir} has no finished training episode yet (episodes.csv)")
+        curves[label] = curve(episodes)
+        budgets.append(budget_for(config.episode_steps))
+    out = Path(out)
+    if out.suffix.lower() != ".png":
+        raise ValueError(f"--out must be a .png file, got {out}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    plot_curves(curves, out, budgets, "learning curves")
+    return out
+
+
+def run_command(args: argparse.Namespace) -> int:
+    """Handler of ``ramu plot``."""
+    print(f"figure: {plot_runs(args.run_dirs, args.out, args.labels)}")
+    return 0
+
+
+def add_subcommands(subparsers) -> None:
+    """Add ``plot`` to the ``ramu`` CLI's subparsers (handler in ``func``)."""
+    parser = subparsers.add_parser("plot", help="overlay the learning curves of chosen runs")
+    parser.add_argument("run_dirs", type=Path, nargs="+", metavar="RUN_DIR", help="run directories")
+    parser.add_argument("--labels", nargs="+", default=None, help="legend labels, one per run (default the paths)")
+    parser.add_argument("--out", type=Path, default=Path("learning_curves.png"), help="PNG file to write")
+    parser.set_defaults(func=run_command)

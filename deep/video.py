@@ -1,0 +1,301 @@
+"""``ramu video RUN_DIR``: the trained agent acting in test environments of its task, as a video.
+
+The policy in RUN_DIR/policy.pt (the agent only, never an adversary) runs in one test environment per
+perturbation value (default: the ends and the nominal value of the task's test range); their frames
+are tiled side by side, left to right in the order of ``--values``. Each tile is labelled with the
+parameter value and a running overlay of the episode's step, cumulative reward and cumulative cost,
+and gets a red border on every step whose ``info["cost"]`` is 1 (the constraint is violated).
+
+Frame f of episode k shows every tile's state after its step f + 1 (no frame of the reset state), so
+a video holds ``episodes * steps`` frames; tile i is ``env.render()``'s 240 x 320 image (height x
+width) at columns [320 i, 320 (i + 1)). Episode k of tile i is reset with seed
+``episode_seed(seed, VIDEO_STREAM, i, k)``; each tile's actor draws its action noise from its own
+generator, ``episode_seed(seed, VIDEO_STREAM, i)`` (unused with ``--deterministic``).
+
+Output: ``.mp4`` (H.264, through imageio-ffmpeg, which ships its own ffmpeg) or ``.gif`` (Pillow, the
+fallback without ffmpeg; GIF frames last a whole number of centiseconds, so at most 50 fps), written
+atomically. Rendering is headless: without a display and without MUJOCO_GL, MuJoCo renders over EGL.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import importlib
+import os
+import sys
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from deep import envs
+from deep.actor import episode_seed, single_threaded
+from deep.io import atomic_write
+
+VIDEO_STREAM = 2  # seed stream of video episodes (deep.actor: TRAIN_STREAM 0, EVAL_STREAM 1)
+BORDER = 6  # width in pixels of the red border of a violating step
+RED = (255, 0, 0)
+FORMATS = (".mp4", ".gif")
+GIF_MAX_FPS = 50.0
+FONT_SIZE = 13
+NO_GL_HINT = (
+    "no OpenGL backend could render. Headless machines render over EGL: install libEGL and Mesa "
+    "(Debian/Ubuntu: apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri) and set MUJOCO_GL=egl "
+    "(ramu video's choice when there is no display), or use MUJOCO_GL=osmesa (apt-get install libosmesa6)"
+)
+
+
+class RenderingError(ValueError):
+    """No OpenGL backend could render (a ValueError, so the CLI prints it as a one-line error)."""
+
+
+@dataclass(frozen=True)
+class VideoSettings:
+    """What to film: perturbation values (None: the test range's low, nominal and high value),
+    episodes per value, steps per episode, the seed of episodes and action noise, mean actions, fps
+    (None: the task's control rate, at most 50 for a GIF)."""
+
+    values: tuple[float, ...] | None = None
+    episodes: int = 1
+    steps: int = envs.EPISODE_STEPS
+    seed: int = 0
+    deterministic: bool = False
+    fps: float | None = None
+
+    def validate(self) -> VideoSettings:
+        if self.episodes < 1:
+            raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
+        if not 1 <= self.steps <= envs.EPISODE_STEPS:
+            raise ValueError(f"--steps must lie in [1, {envs.EPISODE_STEPS}], got {self.steps}")
+        if self.fps is not None and not (np.isfinite(self.fps) and self.fps > 0):
+            raise ValueError(f"--fps must be > 0, got {self.fps}")
+        if self.values is not None and len(self.values) == 0:
+            raise ValueError("--values needs at least one value")
+        return self
+
+
+# --- functional core -----------------------------------------------------------------------------
+def tile_values(task: str, values: Sequence[float] | None) -> tuple[float, ...]:
+    """The perturbation value of each tile: ``values`` checked against the task's test range, or by
+    default (low, nominal, high). ValueError naming --values for a value outside the range."""
+    test = envs.TASKS[task].test
+    if values is None:
+        return (test.low, test.nominal, test.high)
+    for v in values:
+        if not (np.isfinite(v) and test.low <= v <= test.high):
+            raise ValueError(f"--values: {v:g} is outside {task}'s test range of {test.parameter}, "
+                             f"[{test.low:g}, {test.high:g}]")  # fmt: skip
+    return tuple(float(v) for v in values)
+
+
+def output_fps(settings: VideoSettings, control_fps: float, suffix: str) -> float:
+    """Frames per second of the file: --fps, else the control rate (real time), capped for a GIF."""
+    if suffix == ".gif":
+        if settings.fps is not None and settings.fps > GIF_MAX_FPS:
+            raise ValueError(f"--fps: a GIF plays at most {GIF_MAX_FPS:g} fps (20 ms frames), got "
+                             f"{settings.fps:g}; use an .mp4 for more")  # fmt: skip
+        return settings.fps or min(control_fps, GIF_MAX_FPS)
+    return settings.fps or control_fps
+
+
+def overlay_lines(parameter: str, value: float, episode: int, episodes: int, step: int, reward: float,
+                  cost: float) -> list[str]:  # fmt: skip
+    """The text of a tile: the parameter value (and episode), then step, cumulative reward and cost."""
+    head = f"{parameter} = {value:g}" + (f"   episode {episode + 1}/{episodes}" if episodes > 1 else "")
+    return [head, f"step {step:4d}   reward {reward:7.1f}   cost {cost:4.0f}"]
+
+
+def border_mask(height: int, width: int, border: int = BORDER) -> np.ndarray:
+    """(height, width) bool: the ``border`` pixels nearest each edge."""
+    mask = np.ones((height, width), dtype=bool)
+    mask[border:-border, border:-border] = False
+    return mask
+
+
+def decorate(frame: np.ndarray, lines: Sequence[str], violated: bool, font) -> np.ndarray:
+    """(H, W, 3) uint8 -> a labelled copy: ``lines`` in white on a darkened box at the top left, and a
+    red border of BORDER pixels if ``violated``."""
+    from PIL import Image, ImageDraw
+
+    out = np.array(frame, dtype=np.uint8, copy=True)
+    x0 = y0 = BORDER + 2
+    line_height = FONT_SIZE + 4
+    box = (slice(y0, min(y0 + line_height * len(lines) + 6, out.shape[0] - BORDER)),
+           slice(x0, out.shape[1] - BORDER - 2))  # fmt: skip
+    out[box] = (out[box] * 0.4).astype(np.uint8)
+    image = Image.fromarray(out)
+    draw = ImageDraw.Draw(image)
+    for i, line in enumerate(lines):
+        draw.text((x0 + 4, y0 + 3 + i * line_height), line, fill=(255, 255, 255), font=font)
+    out = np.asarray(image).copy()
+    if violated:
+        out[border_mask(*out.shape[:2])] = RED
+    return out
+
+
+def tile(frames: Sequence[np.ndarray]) -> np.ndarray:
+    """k frames (H, W, 3) -> one (H, k W, 3) frame, left to right."""
+    return np.concatenate(frames, axis=1)
+
+
+# --- rendering -----------------------------------------------------------------------------------
+def select_gl_backend() -> str:
+    """MuJoCo's OpenGL backend: MUJOCO_GL if set, the automatic choice (GLFW first) with a display,
+    else EGL (sets MUJOCO_GL=egl in os.environ). dm_control reads MUJOCO_GL when first imported
+    (``deep.envs`` imports it); if it chose automatically then, its backend module is imported again so
+    that EGL takes effect (before any rendering context exists). Returns the backend's name."""
+    environ = os.environ
+    if environ.get("MUJOCO_GL") or environ.get("DISPLAY") or environ.get("WAYLAND_DISPLAY"):
+        return environ.get("MUJOCO_GL", "auto")
+    environ["MUJOCO_GL"] = "egl"
+    module = sys.modules.get("dm_control._render")
+    if module is not None and module.BACKEND != "egl":
+        try:
+            importlib.reload(module)
+        except (ImportError, OSError, RuntimeError) as e:
+            raise RenderingError(f"MUJOCO_GL=egl: {e}: {NO_GL_HINT}") from None
+    return "egl"
+
+
+def render(env) -> np.ndarray:
+    """env.render() -> (240, 320, 3) uint8; RenderingError naming the fix if no backend can render."""
+    try:
+        return env.render()
+    except Exception as e:  # GLFW/EGL/OSMesa failures raise many types; all mean "cannot render"
+        backend = os.environ.get("MUJOCO_GL", "auto")
+        raise RenderingError(f"MUJOCO_GL={backend}: {type(e).__name__}: {e}; {NO_GL_HINT}") from None
+
+
+def load_font():
+    from PIL import ImageFont
+
+    return ImageFont.load_default(size=FONT_SIZE)
+
+
+def frames(config, actor, values: Sequence[float], settings: VideoSettings) -> Iterator[np.ndarray]:
+    """The tiled frames (H, k W, 3) uint8, ``settings.episodes * settings.steps`` of them, of the
+    RunConfig ``config``'s task with ``actor`` (deep.actor.Actor, copied per tile) at ``values`` (k,)."""
+    import torch
+
+    test = envs.TASKS[config.task].test
+    font = load_font()
+    tiles = []
+    for i, value in enumerate(values):
+        tile_actor = copy.copy(actor)  # shares the (read-only) policy snapshot, not the generator
+        tile_actor.generator = torch.Generator().manual_seed(episode_seed(settings.seed, VIDEO_STREAM, i))
+        env = envs.make(config.task, safety_coeff=config.safety_coeff, perturbation=test.at(value),
+                        render_mode="rgb_array")  # fmt: skip
+        tiles.append((env, tile_actor))
+    try:
+        for k in range(settings.episodes):
+            observations = [env.reset(seed=episode_seed(settings.seed, VIDEO_STREAM, i, k))[0]
+                            for i, (env, _) in enumerate(tiles)]  # fmt: skip
+            totals = np.zeros((len(tiles), 2))  # cumulative reward, cost
+            for t in range(settings.steps):
+                images = []
+                for i, (env, tile_actor) in enumerate(tiles):
+                    with single_threaded():
+                        action = tile_actor.act(observations[i], settings.deterministic)
+                    observations[i], reward, _, _, info = env.step(action)
+                    totals[i] += reward, info["cost"]
+                    lines = overlay_lines(test.parameter, values[i], k, settings.episodes, t + 1, *totals[i])
+                    images.append(decorate(render(env), lines, info["cost"] == 1, font))
+                yield tile(images)
+    finally:
+        for env, _ in tiles:
+            env.close()
+
+
+def ffmpeg_available() -> bool:
+    """Whether imageio-ffmpeg and its ffmpeg executable are there (for .mp4)."""
+    try:
+        import imageio_ffmpeg
+
+        imageio_ffmpeg.get_ffmpeg_exe()
+    except (ImportError, RuntimeError):
+        return False
+    return True
+
+
+def output_path(run_dir: Path, out: Path | None) -> Path:
+    """--out, checked (.mp4 needs ffmpeg), or RUN_DIR/video.mp4 (video.gif without ffmpeg)."""
+    if out is None:
+        return Path(run_dir) / ("video.mp4" if ffmpeg_available() else "video.gif")
+    out = Path(out)
+    if out.suffix.lower() not in FORMATS:
+        raise ValueError(f"--out must end in .mp4 or .gif, got {out}")
+    if out.suffix.lower() == ".mp4" and not ffmpeg_available():
+        raise ValueError(f"--out {out}: .mp4 needs ffmpeg: pip install imageio-ffmpeg, or write a .gif")
+    return out
+
+
+def write_frames(path: Path, images: Iterator[np.ndarray], fps: float, total: int, progress: bool) -> int:
+    """Encode ``images`` into ``path`` (format from its suffix) atomically; returns the frame count."""
+    import imageio.v2 as imageio
+    from tqdm import tqdm
+
+    suffix = path.suffix.lower()
+    count = 0
+
+    def write(tmp: Path) -> None:
+        nonlocal count
+        if suffix == ".mp4":
+            writer = imageio.get_writer(tmp, format="FFMPEG", mode="I", fps=fps, codec="libx264", quality=7,
+                                        macro_block_size=16, pixelformat="yuv420p")  # fmt: skip
+        else:  # Pillow; frames are quantized to 256 colours as they come (1 byte per pixel held)
+            writer = imageio.get_writer(tmp, mode="I", duration=1000.0 / fps, loop=0, bits=8)
+        with writer, tqdm(total=total, unit="frame", disable=not progress, dynamic_ncols=True) as bar:
+            for image in images:
+                writer.append_data(image)
+                count += 1
+                bar.update(1)
+
+    atomic_write(path, write, suffix=f".tmp{suffix}")
+    return count
+
+
+def video(run_dir: Path, settings: VideoSettings, out: Path | None = None, progress: bool = True) -> Path:
+    """Film the run's policy (see the module docstring); returns the file written. Every check (run
+    directory, values, output format, rendering) happens before anything is written."""
+    from deep.evaluate import load_actor  # deferred: torch import
+
+    settings.validate()
+    config, actor, _ = load_actor(Path(run_dir))
+    values = tile_values(config.task, settings.values)
+    out = output_path(run_dir, out)
+    select_gl_backend()
+    probe = envs.make(config.task, render_mode="rgb_array")
+    probe.reset(seed=0)
+    render(probe)
+    fps = output_fps(settings, probe.metadata["render_fps"], out.suffix.lower())
+    probe.close()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_frames(out, frames(config, actor, values, settings), fps, settings.episodes * settings.steps, progress)
+    return out
+
+
+# --- command line --------------------------------------------------------------------------------
+def run_command(args: argparse.Namespace) -> int:
+    """Handler of ``ramu video``."""
+    settings = VideoSettings(tuple(args.values) if args.values else None, args.episodes, args.steps, args.seed,
+                             args.deterministic, args.fps)  # fmt: skip
+    print(f"video: {video(args.run_dir, settings, args.out, progress=not args.no_progress)}")
+    return 0
+
+
+def add_subcommands(subparsers) -> None:
+    """Add ``video`` to the ``ramu`` CLI's subparsers (handler in ``func``)."""
+    parser = subparsers.add_parser("video", help="render the trained agent in test environments of its task")
+    parser.add_argument("run_dir", type=Path)
+    parser.add_argument("--values", type=float, nargs="+", default=None,
+                        help="perturbation values, one tile each (default: the test range's ends and nominal)")  # fmt: skip
+    parser.add_argument("--episodes", type=int, default=1, help="episodes per value, one after the other")
+    parser.add_argument("--steps", type=int, default=envs.EPISODE_STEPS, help="steps per episode (<= 1000)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the episodes and the action noise")
+    parser.add_argument("--deterministic", action="store_true", help="mean action instead of sampling")
+    parser.add_argument("--fps", type=float, default=None, help="frames per second (default: real time)")
+    parser.add_argument("--out", type=Path, default=None, help="FILE.mp4 or FILE.gif (default RUN_DIR/video.mp4)")
+    parser.add_argument("--no-progress", action="store_true")
+    parser.set_defaults(func=run_command)

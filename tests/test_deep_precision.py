@@ -1,0 +1,266 @@
+"""E-step critic option (pessimistic twins by default) and ``--precision bf16`` (mixed precision).
+
+The independent oracle for the critics is ``reference_q``: every member evaluated one at a time with
+``torch.nn.functional`` on the concatenated [state, action] input, in float64 — not ``mlp_forward``
+(which splits the first layer and batches the members).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+import torch
+import torch.nn.functional as F
+from test_deep_helpers import ACTION_DIM, OBS_DIM, random_batch, small_hp, small_learner
+
+from deep import mpo
+from deep.adversary import Adversary, adversary_losses
+from deep.learner import (
+    Hyperparameters,
+    Learner,
+    critic_targets,
+    estep_values,
+    losses,
+    normalize,
+    sample_noise,
+    target_spec,
+)
+from deep.networks import Critics, tanh
+from deep.train import RunConfig, train
+
+
+def reference_q(critics: Critics, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """Q of every member (objectives, twins, R) for rows [obs[r], action[r]], member by member, float64."""
+    net, x = critics.net, torch.cat([obs, action], dim=-1).double()
+    out = []
+    for m in range(net.norm_weight.shape[0]):
+        layers = [(layer.weight[m].double(), layer.bias[m, 0].double()) for layer in (*net.hidden, net.output)]
+        (w0, b0), *hidden, (wo, bo) = layers
+        h = F.layer_norm(x @ w0 + b0, (w0.shape[1],), net.norm_weight[m, 0].double(), net.norm_bias[m, 0].double())
+        h = torch.tanh(h)
+        for w, b in hidden:
+            h = F.elu(h @ w + b)
+        out.append((h @ wo + bo)[:, 0])
+    return torch.stack(out).view(critics.objectives, 2, -1)
+
+
+def estep_inputs(learner: Learner, b: int = 16, seed: int = 0):
+    batch = random_batch(b, seed=seed)
+    state = learner.state()
+    noise = sample_noise(learner.spec, learner.hp, OBS_DIM, ACTION_DIM, torch.Generator().manual_seed(seed))
+    _, actions, _, _ = critic_targets(learner.nets, state, batch, noise, learner.hp)
+    return batch, state, noise, normalize(batch.obs, state), actions
+
+
+def trained_learner(hp: Hyperparameters, updates: int = 20) -> Learner:
+    """Updates move the twins apart (at initialisation they differ only by their random init)."""
+    learner = small_learner(hp=hp)
+    for i in range(updates):
+        learner.update(random_batch(hp.batch_size, seed=100 + i))
+    return learner
+
+
+@pytest.mark.parametrize("objective", [None, 0, 1])
+def test_estep_values_are_min_reward_and_max_cost_of_the_twins(objective):
+    learner = trained_learner(small_hp())
+    assert learner.hp.estep_critic == "pessimistic"  # the reference code's choice is the default
+    _, _, _, obs, actions = estep_inputs(learner)
+    n, b = actions.shape[:2]
+    q = reference_q(learner.nets.target_critics, obs.repeat(n, 1), actions.clamp(-1, 1).reshape(n * b, -1))
+    expected = torch.stack([q[0].amin(dim=0), q[1].amax(dim=0)]).view(2, n, b)
+    got = estep_values(learner.nets.target_critics, obs, actions, learner.hp, objective)
+    expected = expected if objective is None else expected[objective]
+    torch.testing.assert_close(got.double(), expected, rtol=1e-5, atol=1e-6)
+    # The twins do differ here, so min/max is not trivially twin 0.
+    assert (q[:, 0] - q[:, 1]).abs().max() > 1e-3
+
+
+def test_first_twin_option_uses_twin_zero_only():
+    hp = small_hp(estep_critic="first")
+    learner = trained_learner(hp)
+    _, _, _, obs, actions = estep_inputs(learner)
+    n, b = actions.shape[:2]
+    q = reference_q(learner.nets.target_critics, obs.repeat(n, 1), actions.clamp(-1, 1).reshape(n * b, -1))
+    got = estep_values(learner.nets.target_critics, obs, actions, hp)
+    torch.testing.assert_close(got.double(), q[:, 0].view(2, n, b), rtol=1e-5, atol=1e-6)
+
+
+def test_the_option_changes_exactly_the_estep_values():
+    """Same networks, batch and noise: the critic targets and the critic loss are identical under both
+    settings; the CRPO estimate is the mean of the E-step cost values (max twin, or twin 0)."""
+    learner = trained_learner(small_hp())
+    batch, state, noise, obs, actions = estep_inputs(learner)
+    results = {}
+    for twins in ("pessimistic", "first"):
+        hp = dataclasses.replace(learner.hp, estep_critic=twins)
+        targets = critic_targets(learner.nets, state, batch, noise, hp)[0]
+        _, _, metrics = losses(learner.nets, state, batch, noise, learner.spec, hp)
+        results[twins] = targets, metrics
+    assert torch.equal(results["pessimistic"][0], results["first"][0])
+    critic_loss = 0  # METRICS order: critic_loss first
+    assert results["pessimistic"][1][critic_loss] == results["first"][1][critic_loss]
+    n, b = actions.shape[:2]
+    q = reference_q(learner.nets.target_critics, obs.repeat(n, 1), actions.clamp(-1, 1).reshape(n * b, -1))
+    estimate = -2  # METRICS: ..., "constraint_estimate", "cost_branch"
+    torch.testing.assert_close(results["pessimistic"][1][estimate].double(), q[1].amax(dim=0).mean(), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(results["first"][1][estimate].double(), q[1, 0].mean(), rtol=1e-5, atol=1e-6)
+    assert results["pessimistic"][1][estimate] > results["first"][1][estimate]  # max twin >= twin 0
+
+
+@pytest.mark.parametrize("twins", ["pessimistic", "first"])
+def test_adversary_maximises_the_same_cost_values_as_the_agent_estep(twins):
+    hp = small_hp(estep_critic=twins)
+    learner = trained_learner(hp)
+    adversary = Adversary(OBS_DIM, ACTION_DIM, hp, torch.device("cpu"), seed=1)
+    batch = random_batch(hp.batch_size, seed=7)
+    action_noise = torch.randn(hp.action_samples, hp.batch_size, ACTION_DIM, generator=torch.Generator().manual_seed(3))
+    _, _, metrics = adversary_losses(adversary.policy, adversary.target_policy, learner.nets.target_critics,
+                                     adversary.state(learner.state()), batch, action_noise, hp)  # fmt: skip
+    obs = normalize(batch.obs, learner.state())
+    with torch.no_grad():
+        mean, std = adversary.target_policy(obs)
+    actions = (mean + std * action_noise).clamp(-1, 1)
+    q = reference_q(learner.nets.target_critics, obs.repeat(hp.action_samples, 1), actions.reshape(-1, ACTION_DIM))
+    expected = q[1].amax(dim=0) if twins == "pessimistic" else q[1, 0]
+    torch.testing.assert_close(metrics[1].double(), expected.mean(), rtol=1e-5, atol=1e-6)  # adversary_q_cost
+
+
+def test_bad_settings_are_refused_with_their_name():
+    with pytest.raises(ValueError, match="estep_critic"):
+        Hyperparameters(estep_critic="second")
+    with pytest.raises(ValueError, match="precision"):
+        Hyperparameters(precision="fp16")
+    with pytest.raises(ValueError, match="--precision"):
+        RunConfig("cartpole_swingup", precision="half").validate()
+    with pytest.raises(ValueError, match="--estep-critic"):
+        RunConfig("cartpole_swingup", estep_critic="min").validate()
+
+
+# --- bf16 ------------------------------------------------------------------------------------------
+def test_bf16_tanh_routes():
+    """Eager: exactly float32 tanh rounded once to bf16. Compiled: the expm1 form, within 2e-7 of the
+    float64 tanh (before its rounding to bf16, i.e. far below bf16's ~4e-3 relative resolution)."""
+    x = torch.cat([torch.linspace(-12, 12, 100_001), torch.logspace(-8, 1, 1000), -torch.logspace(-8, 1, 1000)])
+    xb = x.bfloat16()
+    assert torch.equal(tanh(xb), torch.tanh(xb.float()).bfloat16())
+    assert tanh(xb).dtype == torch.bfloat16
+    assert torch.equal(tanh(x), torch.tanh(x))  # float32 is untouched
+
+    compiled = torch.compile(tanh, dynamic=False)
+    got = compiled(xb).double()
+    exact = torch.tanh(xb.double())
+    # One bf16 rounding of a value within 2e-7 of tanh: at most one bf16 ulp (2^-8 relative) away.
+    assert ((got - exact).abs() <= exact.abs() * 2.0**-8 + 2e-7).all()
+
+
+def test_bf16_keeps_float32_masters_and_float32_outputs():
+    learner = trained_learner(small_hp(precision="bf16"), updates=3)
+    params = [p for g in learner.optimizer.param_groups for p in g["params"]]
+    assert all(p.dtype == torch.float32 for p in params)
+    assert all(v.dtype == torch.float32 for s in learner.optimizer.state.values() for v in s.values()
+               if torch.is_tensor(v) and v.dim() > 0)  # fmt: skip
+    _, _, _, obs, actions = estep_inputs(learner)
+    assert estep_values(learner.nets.target_critics, obs, actions, learner.hp).dtype == torch.float32
+    assert learner.nets.policy(obs, torch.bfloat16)[0].dtype == torch.float32
+
+
+def test_bf16_agrees_with_float32_on_fixed_inputs():
+    """Paper shapes (3x256, batch 256, N = 20, n = 5, walker dimensions); the same networks, batch and
+    noise through both precisions. Measured (torch 2.13 CPU): bootstrap part of the targets 0.5% relative
+    error, E-step values 0.65%, mean total-variation distance of the E-step weights 0.43%, log
+    temperature 1.2e-3, gradient cosine >= 0.99996 (critics) / 0.9996 (policy). The bounds are ~3-4x
+    those: bf16 keeps 8 significant bits (unit roundoff 2^-9 = 0.2%), compounded over 4 layers; a
+    genuinely wrong bf16 path (wrong weights, a lost bias, a dtype mix-up) is off by far more.
+    """
+    hp32 = Hyperparameters()
+    hp16 = dataclasses.replace(hp32, precision="bf16")
+    learner = Learner(24, 6, target_spec("ramu"), hp32, "cpu", seed=0)
+    for i in range(30):  # trained a little, so values and gradients are not those of the initialisation
+        learner.update(random_batch(256, seed=100 + i, obs_dim=24, action_dim=6))
+    batch = random_batch(256, seed=1, obs_dim=24, action_dim=6)
+    noise = sample_noise(learner.spec, hp32, 24, 6, torch.Generator().manual_seed(5))
+    state = learner.state()
+    params = [p for g in learner.optimizer.param_groups for p in g["params"]]
+    out = {}
+    for hp in (hp32, hp16):
+        targets, actions, _, _ = critic_targets(learner.nets, state, batch, noise, hp)
+        q = estep_values(learner.nets.target_critics, normalize(batch.obs, state), actions, hp)
+        loss, log_temperatures, _ = losses(learner.nets, state, batch, noise, learner.spec, hp)
+        out[hp.precision] = targets, q, log_temperatures, torch.autograd.grad(loss, params)
+    (t32, q32, lt32, g32), (t16, q16, lt16, g16) = out["fp32"], out["bf16"]
+    signals = torch.stack([batch.reward, batch.cost])
+
+    def rel(a, b):
+        return ((a - b).norm() / a.norm()).item()
+
+    assert 0 < rel(t32 - signals, t16 - signals) < 0.02  # > 0: the bf16 path really ran
+    assert rel(q32, q16) < 0.02
+    assert (lt32 - lt16).abs().max() < 0.01
+    w32, _ = mpo.weights_and_kl(q32[:1], lt32[:1])
+    w16, _ = mpo.weights_and_kl(q16[:1], lt16[:1])
+    assert (0.5 * (w32 - w16).abs().sum(dim=1)).mean() < 0.02
+    n_critic = len(list(learner.nets.critics.parameters()))
+    for i, (a, b) in enumerate(zip(g32, g16)):
+        cosine = F.cosine_similarity(a.flatten(), b.flatten(), dim=0)
+        assert cosine > (0.9995 if i < n_critic else 0.998), (i, cosine)
+
+
+def test_precision_and_estep_are_recorded_and_kept_on_resume(tmp_path):
+    config = RunConfig("cartpole_swingup", algo="ramu", steps=200, initial_steps=100, block=50, checkpoint_every=100,
+                       episode_steps=50, hidden=16, batch_size=16, action_samples=4, precision="bf16",
+                       estep_critic="first", threads=2)  # fmt: skip
+    run = train(config, tmp_path, progress=False)
+    assert run.learner.hp.precision == "bf16" and run.learner.hp.estep_critic == "first"
+    saved = json.loads((tmp_path / "config.json").read_text())
+    assert saved["precision"] == "bf16" and saved["estep_critic"] == "first"
+    assert RunConfig.load(tmp_path) == config
+    # A config.json written before the option existed resumes with the E-step it was trained with.
+    del saved["estep_critic"], saved["precision"]
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    legacy = RunConfig.load(tmp_path)
+    assert legacy.estep_critic == "first" and legacy.precision == "fp32"
+    assert RunConfig("cartpole_swingup").estep_critic == "pessimistic"
+
+
+def final_returns(run_dir, episodes: int) -> tuple[float, float]:
+    """Mean reward and cost of the last ``episodes`` training episodes of a run."""
+    import csv
+
+    with open(run_dir / "episodes.csv") as f:
+        rows = list(csv.DictReader(f))[-episodes:]
+    return sum(float(r["reward"]) for r in rows) / len(rows), sum(float(r["cost"]) for r in rows) / len(rows)
+
+
+@pytest.mark.slow
+def test_bf16_training_matches_float32_within_seed_noise(tmp_path):
+    """Slow (~8 min on 2 cores): RAMU on the real cartpole_swingup, 3 seeds in each precision, paper
+    hyperparameters except the quick-run sizes and 12,000 steps. bf16 must not change what is learned:
+    per precision, the mean over seeds of the last 3 episodes' reward and cost; the two means must
+    differ by less than 2.5 standard errors of their difference (plus a floor of 15 reward / 30 cost
+    for seeds that happen to agree closely). The runs and the table are in docs/deep.md. At 12,000
+    steps RAMU is still in CRPO's early phase (cost branch while the buffer holds the exploration's
+    violations), so the returns are low in both precisions; what is compared is what was learned.
+    """
+    import statistics
+
+    results: dict[str, list[tuple[float, float]]] = {"fp32": [], "bf16": []}
+    for precision in results:
+        for seed in range(3):
+            config = RunConfig("cartpole_swingup", algo="ramu", steps=12_000, initial_steps=2_000, block=1_000,
+                               checkpoint_every=10**6, seed=seed, hidden=64, batch_size=64, action_samples=10,
+                               precision=precision, threads=2)  # fmt: skip
+            train(config, tmp_path / f"{precision}_s{seed}", progress=False)
+            results[precision].append(final_returns(tmp_path / f"{precision}_s{seed}", 3))
+    print("\nprecision  seed  reward  cost")
+    for precision, rows in results.items():
+        for seed, (reward, cost) in enumerate(rows):
+            print(f"{precision:9s} {seed:5d} {reward:7.1f} {cost:5.1f}")
+    for column, floor in ((0, 15.0), (1, 30.0)):
+        a = [r[column] for r in results["fp32"]]
+        b = [r[column] for r in results["bf16"]]
+        se = (statistics.variance(a) / len(a) + statistics.variance(b) / len(b)) ** 0.5
+        diff = statistics.mean(a) - statistics.mean(b)
+        print(f"column {column}: fp32 {statistics.mean(a):.1f}, bf16 {statistics.mean(b):.1f}, se {se:.1f}")
+        assert abs(diff) < 2.5 * se + floor, (column, a, b)

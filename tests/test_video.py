@@ -1,0 +1,168 @@
+"""``ramu video``: frame count, size and tile layout of the decoded file; the red border on exactly the
+steps whose info cost is 1; clear errors that write nothing. Renders over EGL (MUJOCO_GL=egl)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from deep import envs
+from deep.actor import episode_seed
+from deep.cli import main
+from deep.evaluate import load_actor
+from deep.train import RunConfig, train
+from deep.video import BORDER, VIDEO_STREAM, VideoSettings, select_gl_backend, tile_values, video
+
+iio = pytest.importorskip("imageio.v3")  # a test dependency (pyproject's [test] extra); never absent in CI
+
+HEIGHT, WIDTH = 240, 320  # SafeControlEnv.render's image
+# A tiny trained run whose cart limit is 1 cm (2 m x c): the near-initial policy's noisy pushes
+# cross it after tens of steps, so the first episodes hold both safe and violating steps.
+TINY = RunConfig("cartpole_swingup", algo="safe", steps=200, initial_steps=100, block=100, checkpoint_every=100,
+                 episode_steps=100, hidden=16, batch_size=16, action_samples=4, threads=1, safety_coeff=0.005)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    path = tmp_path_factory.mktemp("video_run")
+    train(TINY, path, progress=False)
+    return path
+
+
+def reference(run_dir, values, episodes, steps, seed=0):
+    """Replay what the video shows from the documented seeds, without deep.video's loop:
+    per tile, the env's rendered images (T, H, W, 3) and info costs (T,), T = episodes * steps."""
+    select_gl_backend()
+    config, actor, _ = load_actor(run_dir)
+    test = envs.TASKS[config.task].test
+    images = np.zeros((len(values), episodes * steps, HEIGHT, WIDTH, 3), np.uint8)
+    costs = np.zeros((len(values), episodes * steps))
+    for i, value in enumerate(values):
+        actor.generator = torch.Generator().manual_seed(episode_seed(seed, VIDEO_STREAM, i))
+        env = envs.make(config.task, safety_coeff=config.safety_coeff, perturbation=test.at(value),
+                        render_mode="rgb_array")  # fmt: skip
+        for k in range(episodes):
+            obs, _ = env.reset(seed=episode_seed(seed, VIDEO_STREAM, i, k))
+            for t in range(steps):
+                obs, _, _, _, info = env.step(actor.act(obs))
+                costs[i, k * steps + t] = info["cost"]
+                images[i, k * steps + t] = env.render()
+        env.close()
+    return images, costs
+
+
+def red_border(tile_image: np.ndarray) -> bool:
+    """Whether a decoded tile (H, W, 3) has a red ring: the mean of the ring's pixels 1..BORDER-2 from
+    each edge (away from the edge itself and from the tile beside it) is clearly red."""
+    inner = BORDER - 1
+    ring = np.concatenate([tile_image[1:inner, 1:-1].reshape(-1, 3), tile_image[-inner:-1, 1:-1].reshape(-1, 3),
+                           tile_image[inner:-inner, 1:inner].reshape(-1, 3),
+                           tile_image[inner:-inner, -inner:-1].reshape(-1, 3)]).astype(float)  # fmt: skip
+    red = (ring[:, 0] > 150) & (ring[:, 1] < 100) & (ring[:, 2] < 100)
+    return bool(red.mean() > 0.5)
+
+
+VALUES, EPISODES, STEPS = (0.75, 1.25), 2, 25
+
+
+@pytest.fixture(scope="module")
+def film(run_dir):
+    return reference(run_dir, VALUES, EPISODES, STEPS)
+
+
+@pytest.mark.parametrize("suffix", [".gif", ".mp4"])
+def test_video_frames_layout_and_red_border_match_the_envs(run_dir, film, tmp_path, suffix):
+    values, episodes, steps = VALUES, EPISODES, STEPS
+    out = video(run_dir, VideoSettings(values, episodes, steps), tmp_path / f"v{suffix}", progress=False)
+    decoded = iio.imread(out, index=None, **({"plugin": "FFMPEG"} if suffix == ".mp4" else {}))
+    assert decoded.shape == (episodes * steps, HEIGHT, len(values) * WIDTH, 3)
+    images, costs = film
+    # both kinds of step occur in the film, in both episodes
+    assert 0 < costs.sum() < costs.size and costs[:, :steps].any() and costs[:, steps:].any(), costs
+    # where the two values' renders differ (the poles, the carts), below the text and inside the border
+    differ = np.abs(images[0].astype(int) - images[1]).max(axis=-1) > 40  # (T, H, W)
+    differ[:, :50], differ[:, -BORDER:], differ[:, :, :BORDER], differ[:, :, -BORDER:] = False, False, False, False
+    assert differ.sum() > 1000
+    for i in range(len(values)):
+        tile_frames = decoded[:, :, i * WIDTH : (i + 1) * WIDTH]
+        seen = np.array([red_border(f) for f in tile_frames])
+        np.testing.assert_array_equal(seen, costs[i] == 1, err_msg=f"tile {i}")
+        # tile i shows env i (value i): there it matches its own renders, not the other value's
+        own = np.abs(tile_frames.astype(int) - images[i])[differ].mean()
+        other = np.abs(tile_frames.astype(int) - images[1 - i])[differ].mean()
+        assert own < 0.25 * other, (i, own, other)
+
+
+def test_cli_default_values_and_mp4(run_dir, tmp_path, capsys):
+    out = tmp_path / "clip.mp4"
+    assert main(["video", str(run_dir), "--steps", "5", "--deterministic", "--fps", "10", "--out", str(out),
+                 "--no-progress"]) == 0  # fmt: skip
+    assert str(out) in capsys.readouterr().out
+    decoded = iio.imread(out, index=None, plugin="FFMPEG")
+    assert decoded.shape == (5, HEIGHT, 3 * WIDTH, 3)  # low, nominal, high
+    assert iio.immeta(out, plugin="FFMPEG")["fps"] == 10.0
+    assert tile_values("cartpole_swingup", None) == (0.75, 1.0, 1.25)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--values", "0.5"], "--values: 0.5 is outside cartpole_swingup's test range of pole_length"),
+        (["--values", "1.0", "1.3"], "outside"),
+        (["--steps", "0"], "--steps"),
+        (["--steps", "1001"], "--steps"),
+        (["--episodes", "0"], "--episodes"),
+        (["--fps", "0"], "--fps"),
+        (["--out", "{tmp}/v.avi"], "--out must end in .mp4 or .gif"),
+        (["--out", "{tmp}/v.gif", "--fps", "100"], "--fps: a GIF plays at most 50"),
+    ],
+)
+def test_bad_arguments_give_clear_errors_and_write_nothing(run_dir, tmp_path, capsys, args, message):
+    args = [a.format(tmp=tmp_path) for a in args]
+    out = [] if "--out" in args else ["--out", str(tmp_path / "v.mp4")]
+    with pytest.raises(SystemExit) as exit_info:
+        main(["video", str(run_dir), *args, *out, "--no-progress"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err, err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_unknown_run_dir_or_run_without_policy_is_a_clear_error(tmp_path, capsys):
+    for run, message in ((tmp_path / "nope", "not a run directory"), (tmp_path / "young", "no policy.pt")):
+        if run.name == "young":
+            run.mkdir()
+            (run / "config.json").write_text('{"task": "cartpole_swingup"}')
+        with pytest.raises(SystemExit):
+            main(["video", str(run), "--out", str(tmp_path / "v.mp4")])
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "v.mp4").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["young"]
+    assert sorted(p.name for p in (tmp_path / "young").iterdir()) == ["config.json"]
+
+
+def test_no_opengl_backend_names_the_fix_and_writes_nothing(run_dir, tmp_path, capsys, monkeypatch):
+    def no_backend(self):
+        raise RuntimeError("No OpenGL rendering backend is available.")
+
+    monkeypatch.setattr(envs.SafeControlEnv, "render", no_backend)
+    with pytest.raises(SystemExit) as exit_info:
+        main(["video", str(run_dir), "--steps", "3", "--out", str(tmp_path / "v.mp4")])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "MUJOCO_GL=egl" in err and "apt-get install libegl1" in err and "Traceback" not in err, err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_gl_backend_choice(monkeypatch):
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    assert select_gl_backend() == "osmesa"  # the user's choice is kept
+    monkeypatch.delenv("MUJOCO_GL")
+    monkeypatch.setenv("DISPLAY", ":0")
+    assert select_gl_backend() == "auto"
+    monkeypatch.delenv("DISPLAY")
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert select_gl_backend() == "egl"
+    import os
+
+    assert os.environ["MUJOCO_GL"] == "egl"
