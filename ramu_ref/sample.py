@@ -58,10 +58,10 @@ def sample_risk(samples: Array, weights: Any, axis: int = -1) -> Array:
             f"got {tuple(getattr(weights, 'shape', np.shape(weights)))}"
         )
     w = xp.asarray(weights, dtype=samples.dtype, device=device(samples))
-    ordered = xp.sort(samples, axis=axis)
-    if axis % ndim != ndim - 1:
-        ordered = xp.moveaxis(ordered, axis, -1)
-    return xp.sum(ordered * w, axis=-1)
+    # The weights broadcast along `axis` (no transpose of the sorted samples: cheaper, and
+    # torch.func.vmap has no batching rule for moveaxis).
+    w = xp.reshape(w, tuple(n if i == axis % ndim else 1 for i in range(ndim)))
+    return xp.sum(xp.sort(samples, axis=axis) * w, axis=axis)
 
 
 def sample_risk_plus(samples: Array, weights: Any, axis: int = -1) -> Array:
