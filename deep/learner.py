@@ -7,9 +7,11 @@ generator, draws the noise, and applies one optimizer step and the Polyak averag
 
 One update = one pass of the target policy over the n*B perturbed next states and the B replay
 states, one pass of the 4-member target critic (2 objectives x twins) over the n*B next-state rows,
-one pass of twin 0 of each objective over the N*B E-step rows, one pass of the online critic and of
-the online policy on the B replay states, one backward. Everything stays on the device; nothing
-calls ``.item()``.
+one pass of both twins of each objective over the N*B E-step rows (twin 0 only with
+``estep_critic="first"``), one pass of the online critic and of the online policy on the B replay
+states, one backward. Everything stays on the device; nothing calls ``.item()``. With
+``precision="bf16"`` the network passes run in bfloat16 (``networks.mlp_forward``), everything else
+in float32.
 """
 
 from __future__ import annotations
