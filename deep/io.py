@@ -11,6 +11,12 @@ from pathlib import Path
 import torch
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write(path: Path, write: Callable[[Path], None], suffix: str = ".tmp") -> None:
     """Write via ``write(tmp)`` to a temporary file beside ``path``, fsync, then os.replace: readers
     see the old file or the complete new one, never a half-written one. ``suffix`` ends the temporary
@@ -22,6 +28,7 @@ def atomic_write(path: Path, write: Callable[[Path], None], suffix: str = ".tmp"
         write(Path(tmp))
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp's 0600 -> what open() would have given
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
