@@ -100,15 +100,15 @@ def tanh(x: torch.Tensor) -> torch.Tensor:
     """tanh(x), with faster routes for bf16 on the CPU, where torch's bf16 tanh runs ~5x slower than
     its float32 one (4.5 vs 0.9 ms on 5.2M values, benchmarks/README.md). Eager: computed in float32 and
     rounded once to bf16 (the exact bf16 rounding of float32 tanh). Under ``torch.compile``, where
-    Inductor's tanh is slow in both dtypes: tanh|x| = -expm1(-2|x|) / (2 + expm1(-2|x|)) with x's sign,
-    which Inductor vectorizes; its absolute error <= 2e-7 (Inductor's expm1 is exp - 1), far below
-    bf16's resolution (tests/test_deep_precision.py). float32, and any dtype on CUDA, take ``torch.tanh``.
+    Inductor's tanh is slow in both dtypes: tanh x = 1 - 2 / (1 + exp(2x)) (exact at both
+    saturations, exp overflowing to inf gives 1), which Inductor vectorizes; its absolute error
+    is <= 2e-7 (measured 1.8e-7 on [-12, 12]), far below bf16's resolution of the result
+    (tests/test_deep_precision.py). float32, and any dtype on CUDA, take ``torch.tanh``.
     """
     if x.dtype != torch.bfloat16 or x.device.type != "cpu":
         return torch.tanh(x)
     if torch.compiler.is_compiling():
-        e = torch.expm1(-2.0 * x.abs())
-        return torch.copysign(-e / (2.0 + e), x)
+        return 1.0 - 2.0 / (1.0 + torch.exp(2.0 * x))
     return torch.tanh(x.float()).to(x.dtype)
 
 

@@ -140,7 +140,7 @@ def test_bad_settings_are_refused_with_their_name():
 
 # --- bf16 ------------------------------------------------------------------------------------------
 def test_bf16_tanh_routes():
-    """Eager: exactly float32 tanh rounded once to bf16. Compiled: the expm1 form, within 2e-7 of the
+    """Eager: exactly float32 tanh rounded once to bf16. Compiled: 1 - 2 / (1 + exp(2x)), within 2e-7 of the
     float64 tanh (before its rounding to bf16, i.e. far below bf16's ~4e-3 relative resolution)."""
     x = torch.cat([torch.linspace(-12, 12, 100_001), torch.logspace(-8, 1, 1000), -torch.logspace(-8, 1, 1000)])
     xb = x.bfloat16()
