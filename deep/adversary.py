@@ -24,8 +24,9 @@ import numpy as np
 import torch
 
 from deep.learner import Hyperparameters, State, estep_values, mpo_improvement, normalize
-from deep.networks import COST, Critics, GaussianPolicy, polyak_update
+from deep.networks import Critics, GaussianPolicy, polyak_update
 from deep.replay import Batch, ReplayBuffer
+from deep.targets import COST
 
 ADVERSARY_PROBABILITY = 0.1  # per step, the executed action is the adversary's (Tessler et al.'s alpha)
 UPDATE_EVERY = 10  # agent updates per adversary update

@@ -28,7 +28,6 @@ MIN_STD = 1e-4  # floor of the policy standard deviation (spec: 1e-3 or smaller)
 # softplus(raw + offset) + MIN_STD equals INIT_STD at raw = 0.
 _STD_OFFSET = math.log(math.expm1(INIT_STD - MIN_STD))
 ALL = slice(None)
-REWARD, COST = 0, 1  # objective indices of Critics
 TWINS = ("pessimistic", "first")  # how Critics.values combines the twins
 LAYER_NORM_EPS = 1e-5  # F.layer_norm's default
 
@@ -248,10 +247,8 @@ class Critics(nn.Module):
         q = self.net(obs, members, dtype, rows=action)[..., 0]  # (members, R)
         if twins == "first":
             return q if objective is None else q[0]
-        q = q.view(-1, 2, q.shape[-1])  # (objectives, twins, R)
-        if objective is None:
-            return pessimistic(q)
-        return q[0].amax(dim=0) if objective == COST else q[0].amin(dim=0)
+        q = pessimistic(q.view(-1, 2, q.shape[-1]), tuple(range(self.objectives)) if objective is None else (objective,))
+        return q if objective is None else q[0]
 
 
 def polyak_update(target: nn.Module, online: nn.Module, tau: float) -> None:

@@ -36,10 +36,14 @@ def perturbed_next_states(obs: torch.Tensor, next_obs: torch.Tensor, factors: to
     return torch.addcmul(next_obs, factors - 1.0, next_obs - obs)
 
 
-def pessimistic(q: torch.Tensor) -> torch.Tensor:
-    """Twin values (2 objectives, 2 twins, ...) -> (2, ...): min over the twins for the reward
-    (objective 0), max for the cost (objective 1): the pessimistic side of each."""
-    return torch.stack([q[0].amin(dim=0), q[1].amax(dim=0)])
+REWARD, COST = 0, 1  # objective indices (of Critics, and of the targets' rows)
+
+
+def pessimistic(q: torch.Tensor, objectives: tuple[int, ...] = (REWARD, COST)) -> torch.Tensor:
+    """Twin values (len(objectives), 2 twins, ...) -> (len(objectives), ...): min over the twins for
+    the reward, max for the cost: the pessimistic side of each. ``objectives`` names the objective
+    of each row of ``q`` (default: reward, then cost)."""
+    return torch.stack([q[i].amax(dim=0) if k == COST else q[i].amin(dim=0) for i, k in enumerate(objectives)])
 
 
 def risk_targets(
