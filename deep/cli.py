@@ -55,6 +55,9 @@ def _parser() -> argparse.ArgumentParser:
     small.add_argument("--batch-size", type=int, default=256)
     small.add_argument("--action-samples", type=int, default=20, help="E-step actions per state (N)")
     small.add_argument("--learning-rate", type=float, default=1e-4, help="Adam, policy and critics (paper: 1e-4)")
+    small.add_argument("--tau", type=float, default=5e-3, help="Polyak rate of the target networks (paper: 5e-3)")
+    small.add_argument("--init-log-alpha-std", type=float, default=1000.0,
+                       help="softplus-raw initial covariance-KL multiplier of the M-step (Acme's: 1000)")
     small.add_argument("--episode-steps", type=int, default=1000, help="time limit per episode (<= 1000)")
     small.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     small.add_argument("--compile", action="store_true", default=None,

@@ -20,7 +20,7 @@ import numpy as np
 
 from deep import envs
 from deep.io import atomic_write
-from deep.plots import plt  # pyplot, with deep.plots' Agg backend
+from deep.plots import label_steps_axis, plt  # pyplot, with deep.plots' Agg backend
 
 SMOOTH_EPISODES = 10  # trailing window of the smoothed curve
 PLOT_EVERY_SECONDS = 30.0  # training.png is redrawn at a block end at most this often (and at the end)
@@ -77,7 +77,7 @@ def plot_curves(curves: Mapping[str, Curve], path: Path, budgets: Sequence[float
     ax_cost.legend(fontsize=8)
     ax_reward.set_ylabel("episode reward")
     ax_cost.set_ylabel("episode cost")
-    ax_cost.set_xlabel("environment steps")
+    label_steps_axis(ax_cost)
     ax_reward.legend(fontsize=8, title=f"solid: mean of last {SMOOTH_EPISODES} episodes", title_fontsize=7)
     if title:
         ax_reward.set_title(title, fontsize=9)

@@ -12,8 +12,16 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.ticker import EngFormatter  # noqa: E402
 
 from deep.io import atomic_write  # noqa: E402
+
+
+def label_steps_axis(ax) -> None:
+    """x label "environment steps", ticks in engineering units (10k, 1M): a narrow panel's plain
+    5-6 digit labels run into each other."""
+    ax.set_xlabel("environment steps")
+    ax.xaxis.set_major_formatter(EngFormatter(sep=""))
 
 
 def mean_and_half_se(rows: Sequence[tuple], column: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -41,7 +41,7 @@ import numpy as np
 from deep import envs
 from deep.curves import budget_for, read_training
 from deep.io import atomic_csv, atomic_text, atomic_write
-from deep.plots import mean_and_half_se
+from deep.plots import label_steps_axis, mean_and_half_se
 from deep.study import RunSpec, variant_label
 from deep.sweep import DONE_FILE, read_json
 
@@ -284,7 +284,7 @@ def plot_training(curves: Mapping[str, Mapping[str, Sequence[tuple]]], path: Pat
         for label, rows in curves[task].items():
             _draw(axes[0, column], axes[1, column], rows, label)
         axes[1, column].axhline(envs.SAFETY_BUDGET, color="black", linestyle=":", linewidth=1)
-        axes[1, column].set_xlabel("environment steps")
+        label_steps_axis(axes[1, column])
     _save(fig, path, title)
 
 

@@ -48,7 +48,7 @@ import torch
 from tqdm import tqdm
 
 from deep.io import ERROR_FILE, atomic_text, write_error
-from deep.study import Resources, RunSpec, Study, load_study, select
+from deep.study import Resources, RunSpec, Study, load_study, select, shipped_studies
 
 SPEC_FILE, DONE_FILE, LOG_FILE = "spec.json", "done.json", "worker.log"
 EVAL_DIR = "eval"
@@ -450,7 +450,7 @@ def study_record(study: Study) -> dict:
 
 # --- command line --------------------------------------------------------------------------------
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("study", help="shipped study name (paper, safety-coeff, eps, smoke, learning, mpo-lr) or a TOML path")
+    parser.add_argument("study", help=f"shipped study name ({', '.join(shipped_studies())}) or a TOML path")
     parser.add_argument("--out", type=Path, required=True, help="sweep directory (created; reused to resume)")
     parser.add_argument("--backend", choices=("local", "ray"), default="local")
     parser.add_argument(

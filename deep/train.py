@@ -84,6 +84,9 @@ class RunConfig:
     batch_size: int = 256
     action_samples: int = 20
     learning_rate: float = 1e-4  # Adam, policy and critics (paper Table 5); other values are not the paper's
+    # Diagnostic knobs of docs/results.md's MPO sanity check; other values are not the paper's.
+    tau: float = 5e-3  # Polyak rate of every target network (paper Table 5)
+    init_log_alpha_std: float = 1000.0  # softplus-raw initial covariance-KL multiplier (Acme's MPO)
     episode_steps: int = 1000  # truncate episodes earlier (time limit, not terminal) for quick runs
     tensorboard: bool = False  # also write the CSV logs as TensorBoard events (deep/board.py)
 
@@ -113,6 +116,10 @@ class RunConfig:
             raise ValueError(f"--tensorboard needs the tensorboard package: {board.INSTALL_HINT}")
         if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
             raise ValueError(f"--learning-rate must be a finite number > 0, got {self.learning_rate}")
+        if not (math.isfinite(self.tau) and 0.0 < self.tau <= 1.0):
+            raise ValueError(f"--tau must lie in (0, 1] (1 = copy the online networks), got {self.tau}")
+        if not math.isfinite(self.init_log_alpha_std):
+            raise ValueError(f"--init-log-alpha-std must be a finite number, got {self.init_log_alpha_std}")
         if self.action_samples < 2:
             raise ValueError(f"--action-samples must be >= 2, got {self.action_samples}")
         if self.threads is not None and self.threads < 1:
@@ -142,7 +149,8 @@ class RunConfig:
     def hyperparameters(self) -> Hyperparameters:
         return Hyperparameters(
             hidden=self.hidden, batch_size=self.batch_size, action_samples=self.action_samples,
-            learning_rate=self.learning_rate, estep_critic=self.estep_critic, precision=self.precision,
+            learning_rate=self.learning_rate, tau=self.tau, init_log_alpha_std=self.init_log_alpha_std,
+            estep_critic=self.estep_critic, precision=self.precision,
         )  # fmt: skip
 
     def target_spec(self, hp: Hyperparameters) -> TargetSpec:

@@ -163,6 +163,9 @@ def test_cli_train_then_evaluate(tmp_path, capsys):
         (["train", "cartpole_swingup", "--action-samples", "1", "--out", "x"], "--action-samples"),
         (["train", "cartpole_swingup", "--learning-rate", "0", "--out", "x"], "--learning-rate"),
         (["train", "cartpole_swingup", "--learning-rate", "nan", "--out", "x"], "--learning-rate"),
+        (["train", "cartpole_swingup", "--tau", "0", "--out", "x"], "--tau"),
+        (["train", "cartpole_swingup", "--tau", "1.5", "--out", "x"], "--tau"),
+        (["train", "cartpole_swingup", "--init-log-alpha-std", "inf", "--out", "x"], "--init-log-alpha-std"),
         (["train", "--resume", "does/not/exist"], "no checkpoint.pt"),
         (["evaluate", "does/not/exist"], "not a run directory"),
         (["evaluate", "does/not/exist", "--grid", "0"], "--grid"),
@@ -232,7 +235,8 @@ def test_compiled_update_equals_the_eager_update(estep_critic):
     [(["--compile"], "compile", True, False), (["--tensorboard"], "tensorboard", True, False),
      (["--precision", "bf16"], "precision", "bf16", "fp32"),
      (["--estep-critic", "first"], "estep_critic", "first", "pessimistic"),
-     (["--learning-rate", "3e-4"], "learning_rate", 3e-4, 1e-4)],
+     (["--learning-rate", "3e-4"], "learning_rate", 3e-4, 1e-4), (["--tau", "0.02"], "tau", 0.02, 5e-3),
+     (["--init-log-alpha-std", "1"], "init_log_alpha_std", 1.0, 1000.0)],
 )  # fmt: skip
 def test_train_flags_reach_the_config(tmp_path, monkeypatch, flags, field, value, default):
     seen = {}
@@ -254,6 +258,26 @@ def test_learning_rate_reaches_the_policy_and_critic_optimizers():
     learner = Learner(3, 1, target_spec("mpo"), hp, "cpu", seeds=0)
     lrs = [g["lr"] for g in learner.optimizer.param_groups]
     assert lrs[:2] == [3e-4, 3e-4] and lrs[2] == hp.dual_learning_rate  # critics, policy; duals unchanged
+
+
+def test_tau_and_initial_covariance_multiplier_reach_the_learner():
+    """--tau sets the Polyak rate: after one update every target moved by exactly tau of the gap
+    to its updated online network; --init-log-alpha-std sets the covariance-KL multiplier's raw start."""
+    from deep.learner import Learner, target_spec
+    from deep.replay import Batch
+
+    hp = RunConfig("cartpole_swingup", algo="mpo", hidden=16, tau=0.25, init_log_alpha_std=2.0).hyperparameters()
+    learner = Learner(3, 1, target_spec("mpo"), hp, "cpu", seeds=0)
+    assert torch.equal(learner.log_alphas[0, 1].detach(), torch.full((1,), 2.0))
+    targets, online = learner.polyak_pairs
+    before = [t.detach().clone() for t in targets]
+    gen = torch.Generator().manual_seed(0)
+    b = hp.batch_size
+    obs, action = torch.randn(b, 3, generator=gen), torch.rand(b, 1, generator=gen) * 2 - 1
+    learner.update([Batch(obs, action, torch.rand(b, generator=gen), torch.zeros(b), obs + 0.1, torch.ones(b))])
+    for target, net, old in zip(targets, online, before):  # target' = old + tau (online' - old)
+        torch.testing.assert_close(target, old + 0.25 * (net.detach() - old), rtol=1e-5, atol=1e-6)
+    assert any(not torch.equal(t, o) for t, o in zip(targets, before))  # the targets did move
 
 
 class Exploit:

@@ -5,8 +5,10 @@ seed-to-seed band."""
 
 from __future__ import annotations
 
+import csv
 import json
 import statistics
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -14,6 +16,7 @@ import pytest
 from deep.report import load_results, read_evaluation, report
 from deep.study import load_study
 from deep.sweep import study_record, sweep
+from deep.train import RunConfig
 
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"  # one sweep directory per study
 SLICE = "cartpole_swingup__mpo__seed0"  # the regression slice: the cheapest algorithm, one seed
@@ -25,7 +28,8 @@ SLICE = "cartpole_swingup__mpo__seed0"  # the regression slice: the cheapest alg
 BAND_SDS = 5
 
 
-COMMITTED = ("learning", "mpo-lr")  # docs/results/<study>/, each from a real `ramu sweep <study>`
+COMMITTED = ("learning", "mpo-lr", "mpo-tau", "mpo-std")  # docs/results/<study>/, each from `ramu sweep <study>`
+LONG_RUNS = RESULTS / "mpo-100k"  # single `ramu train` runs, one folder per seed (docs/results.md, "100k steps")
 
 
 @pytest.mark.parametrize("name", COMMITTED)
@@ -51,6 +55,24 @@ def test_committed_runs_are_the_shipped_study_finished_and_without_large_files(n
         assert saved == json.loads(json.dumps(spec.identity())), spec.run_id
     large = [p for p in results.rglob("*") if p.is_file() and p.stat().st_size > 200_000]
     assert not large, f"committed results should be small files only: {large}"
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_committed_100k_runs_are_the_papers_mpo_run_to_the_end_and_evaluated(seed):
+    """The 100k-step runs have the paper's MPO settings except the length and the recorded fast path,
+    every training episode exactly once (seed 0 was resumed from a checkpoint), and complete
+    evaluations: the 21 test pole lengths x 10 episodes, and 10 episodes at the nominal length."""
+    run = LONG_RUNS / f"seed{seed}"
+    expected = RunConfig("cartpole_swingup", algo="mpo", steps=100_000, seed=seed, precision="bf16", compile=True,
+                         checkpoint_every=30_000)  # fmt: skip
+    assert RunConfig.load(run) == expected  # seed 0's config.json predates --tau: load fills in the value it ran with
+    with open(run / "episodes.csv", newline="") as f:
+        steps = [int(row["step"]) for row in csv.DictReader(f)]
+    assert steps == list(range(1_000, 100_001, 1_000))
+    grid = Counter(value for value, _, _ in read_evaluation(run / "eval" / "evaluation.csv"))
+    assert len(grid) == 21 and set(grid.values()) == {10} and min(grid) == 0.75 and max(grid) == 1.25
+    nominal = [value for value, _, _ in read_evaluation(run / "eval-nominal" / "evaluation.csv")]
+    assert nominal == [1.0] * 10
 
 
 def run_means(run_dir: Path) -> tuple[float, float]:
