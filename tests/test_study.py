@@ -11,7 +11,7 @@ import pytest
 from deep import envs
 from deep.study import STUDY_ALGOS, load_study, parse_study, run_id, select, shipped_studies, tomllib
 
-SHIPPED = ("paper", "safety-coeff", "eps", "smoke")
+SHIPPED = ("paper", "safety-coeff", "eps", "smoke", "robustness")
 PAPER_TASKS = {"cartpole_swingup", "walker_walk", "walker_run", "quadruped_walk", "quadruped_run"}
 
 
@@ -76,6 +76,10 @@ def test_shipped_studies_match_the_issue():
     smoke = load_study("smoke")
     assert set(smoke.tasks) == set(envs.TASKS) and set(smoke.algos) == set(STUDY_ALGOS)
     assert smoke.steps <= 5_000
+    robust = load_study("robustness")  # issue 18: the paper's settings, >= 100k steps, the test grid
+    assert robust.tasks == ("cartpole_swingup",) and robust.algos == ("safe", "ramu")
+    assert robust.steps >= 100_000 and len(robust.seeds) >= 2 and robust.evaluate == {"episodes": 10}
+    assert not robust.axes and robust.train.get("precision", "fp32") == "fp32"
 
 
 def test_run_ids_are_readable_and_stable():
