@@ -1,4 +1,4 @@
-"""Benchmark deep.envs against stock dm_control (issue 3).
+"""Benchmark deep.envs against stock dm_control.
 
 1. Steps per second of each task through our Gymnasium env and through stock dm_control, on the
    same trajectory: same seed, same random actions, and stock put into our initial state (for the

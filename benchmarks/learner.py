@@ -30,9 +30,11 @@ import torch
 
 from deep import envs
 from deep.actor import Actor, Collector
-from deep.learner import PRECISIONS, Hyperparameters, Learner, target_spec
-from deep.networks import TWINS
+from deep.config import PRECISIONS, TWINS, Hyperparameters
+from deep.learner import Learner
+from deep.process import keep_freed_memory
 from deep.replay import ReplayBuffer
+from deep.update import target_spec
 
 
 def filled_buffer(obs_dim: int, action_dim: int, device: torch.device, rows: int = 20_000) -> ReplayBuffer:
@@ -113,11 +115,12 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--task", default="walker_walk")
     parser.add_argument("--algos", nargs="+", default=["ramu", "safe"], choices=["ramu", "safe"])
-    parser.add_argument("--precision", nargs="+", default=["fp32", "bf16"], choices=sorted(PRECISIONS))
+    parser.add_argument("--precision", nargs="+", default=["fp32", "bf16"], choices=PRECISIONS)
     parser.add_argument("--estep-critic", nargs="+", default=["pessimistic"], choices=TWINS)
     parser.add_argument("--compile", action="store_true", help="also time the torch.compile'd updates (--compile)")
     parser.add_argument("--members", type=int, nargs="+", default=[1], help="seeds stacked per learner (K)")
     args = parser.parse_args()
+    keep_freed_memory()
     torch.set_num_threads(args.threads)
     device = torch.cuda.get_device_name() if args.device.startswith("cuda") else "cpu"
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device} ({device})")

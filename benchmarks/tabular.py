@@ -1,4 +1,4 @@
-"""Tabular sweep benchmark (issue 2): one RAMU Bellman sweep vs its bare data movement, the LP route, memory bandwidth.
+"""Tabular sweep benchmark: one RAMU Bellman sweep vs its bare data movement, the LP route, memory bandwidth.
 
     python benchmarks/tabular.py            # S = 500 and 2,000 dense (A = 8), S = 100,000 sparse (A = 4), K = 5
     python benchmarks/tabular.py --quick    # small sizes, a smoke run

@@ -17,8 +17,7 @@ import numpy as np
 import torch
 
 from deep.networks import _STD_OFFSET, MIN_STD, GaussianPolicy, numpy_forward, stack_numpy, to_numpy
-
-TRAIN_STREAM, EVAL_STREAM = 0, 1
+from deep.seeding import stream_seed
 
 
 @contextmanager
@@ -35,11 +34,6 @@ def single_threaded():
         yield
     finally:
         torch.set_num_threads(threads)
-
-
-def episode_seed(*keys: int) -> int:
-    """A 32-bit env seed from integer keys, e.g. (run seed, TRAIN_STREAM, episode index)."""
-    return int(np.random.SeedSequence(list(keys)).generate_state(1)[0])
 
 
 class Actor:
@@ -167,7 +161,7 @@ class Collector:
         for t in range(steps):
             for m in members:
                 if self.obs[m] is None:
-                    self.obs[m], _ = envs[m].reset(seed=episode_seed(self.seeds[m], TRAIN_STREAM, self.episodes[m]))
+                    self.obs[m], _ = envs[m].reset(seed=stream_seed("train_reset", self.seeds[m], self.episodes[m]))
                     self.returns[m] = 0.0
                 x[m] = self.obs[m]
             with np.errstate(invalid="ignore", over="ignore") if quiet else nullcontext():

@@ -23,10 +23,14 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from deep.learner import Hyperparameters, State, estep_values, mpo_improvement, normalize
+from deep.actor import Actor
+from deep.config import Hyperparameters
+from deep.learner import MetricSums, initial_log_alphas, mpo_adam
 from deep.networks import Critics, GaussianPolicy, polyak_update
 from deep.replay import Batch, ReplayBuffer
+from deep.seeding import stream_seed
 from deep.targets import COST
+from deep.update import State, compute_dtype, estep_values, mpo_improvement, normalize
 
 ADVERSARY_PROBABILITY = 0.1  # per step, the executed action is the adversary's (Tessler et al.'s alpha)
 UPDATE_EVERY = 10  # agent updates per adversary update
@@ -98,7 +102,7 @@ def adversary_losses(
     Returns:
         (loss (), solved log temperatures (2,), metrics (len(ADVERSARY_METRICS),)).
     """
-    obs, dtype = normalize(batch.obs, state), hp.compute_dtype
+    obs, dtype = normalize(batch.obs, state), compute_dtype(hp)
     with torch.no_grad():
         mean_target, std_target = target_policy(obs, dtype)
         actions = mean_target + std_target * action_noise  # (N, B, A)
@@ -127,19 +131,12 @@ class Adversary:
         torch.manual_seed(seed)
         self.policy = GaussianPolicy(obs_dim, action_dim, hp.hidden).to(self.device)
         self.target_policy = copy.deepcopy(self.policy).requires_grad_(False)
-        dev = {"device": self.device, "dtype": torch.float32}
-        self.log_alphas = torch.tensor(
-            [[hp.init_log_alpha_mean] * action_dim, [hp.init_log_alpha_std] * action_dim], **dev
-        ).requires_grad_(True)
-        self.optimizer = torch.optim.Adam([
-            {"params": list(self.policy.parameters()), "lr": hp.learning_rate},
-            {"params": [self.log_alphas], "lr": hp.dual_learning_rate},
-        ], fused=True)  # fmt: skip (fused: as the agent's, deep/learner.py)
-        self.log_temperatures = torch.zeros(2, **dev)
+        self.log_alphas = initial_log_alphas(hp, action_dim, self.device).requires_grad_(True)
+        self.optimizer = mpo_adam(hp, list(self.policy.parameters()), self.log_alphas)
+        self.log_temperatures = torch.zeros(2, device=self.device)
         self.generator = torch.Generator(self.device).manual_seed(seed)
         self.agent_updates = 0
-        self.metric_sums = torch.zeros(len(ADVERSARY_METRICS), **dev)
-        self.updates_since_report = 0
+        self.metrics = MetricSums(ADVERSARY_METRICS, 1, self.device)
 
     def state(self, agent_state: State) -> State:
         """The agent's State with the adversary's duals and temperature warm start."""
@@ -163,17 +160,11 @@ class Adversary:
         self.optimizer.step()
         polyak_update(self.target_policy, self.policy, hp.tau)
         self.log_temperatures = log_temperatures
-        self.metric_sums += metrics
-        self.updates_since_report += 1
+        self.metrics.add(metrics)
 
     def pop_metrics(self) -> dict[str, float]:
         """Means since the last call ("" for a block without adversary updates)."""
-        if not self.updates_since_report:
-            return dict.fromkeys(ADVERSARY_METRICS, "")
-        means = (self.metric_sums / self.updates_since_report).tolist()
-        self.metric_sums.zero_()
-        self.updates_since_report = 0
-        return dict(zip(ADVERSARY_METRICS, means))
+        return self.metrics.pop()[0]
 
     def state_dict(self) -> dict:
         return {
@@ -184,8 +175,7 @@ class Adversary:
             "log_temperatures": self.log_temperatures.clone(),
             "generator": self.generator.get_state(),
             "agent_updates": self.agent_updates,
-            "metric_sums": self.metric_sums.clone(),
-            "updates_since_report": self.updates_since_report,
+            **self.metrics.state_dict(0),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -197,5 +187,43 @@ class Adversary:
         self.log_temperatures = state["log_temperatures"].to(self.device)
         self.generator.set_state(state["generator"])
         self.agent_updates = int(state["agent_updates"])
-        self.metric_sums.copy_(state["metric_sums"])
-        self.updates_since_report = int(state["updates_since_report"])
+        self.metrics.load_state_dict([state])
+
+
+class AdversarialTraining:
+    """The ``adv`` baseline as a run extension (deep/train.py ``Extension``): the adversary learner,
+    its actor and the PR-MDP behaviour policy around the agent's actor; one seed per run.
+
+    Its random streams (deep/seeding.py) are the run's "adversary" (networks, batches),
+    "adversary_actor" (action noise) and "adversary_mixing" (whose action is executed)."""
+
+    key = "adversary"
+    block_fields = ("adversary_action_fraction", *ADVERSARY_METRICS)
+
+    def __init__(self, run) -> None:
+        seed, learner = run.config.seed, run.learner
+        self.adversary = Adversary(learner.obs_dim, learner.action_dim, run.hp, learner.device,
+                                   stream_seed("adversary", seed))  # fmt: skip
+        self.actor = Actor([self.adversary.policy], [stream_seed("adversary_actor", seed)])
+        self.mixed = MixedActor(run.actor, self.actor, ADVERSARY_PROBABILITY, stream_seed("adversary_mixing", seed))
+
+    def behaviour(self, actor) -> MixedActor:
+        return self.mixed
+
+    def sync(self, learner) -> None:
+        self.actor.sync([self.adversary.policy], learner.obs_mean, learner.obs_std)
+
+    def after_update(self, run) -> None:
+        self.adversary.after_agent_update(run.buffers[0], run.learner.nets.target_critics, run.learner.state())
+
+    def pop_metrics(self, length: int) -> dict:
+        return {"adversary_action_fraction": self.mixed.pop_adversary_steps() / length, **self.adversary.pop_metrics()}
+
+    def state_dict(self) -> dict:
+        return {"learner": self.adversary.state_dict(), "mixing": self.mixed.state_dict(),
+                "actor_generator": self.actor.generators[0].get_state()}  # fmt: skip
+
+    def load_state_dict(self, state: dict) -> None:
+        self.adversary.load_state_dict(state["learner"])
+        self.mixed.load_state_dict(state["mixing"])
+        self.actor.generators[0].set_state(state["actor_generator"])

@@ -12,61 +12,66 @@ import sys
 from pathlib import Path
 
 from deep import curves, envs, report, sweep, video
+from deep.config import ALGOS, PRECISIONS, PROCESS_FIELDS, TWINS, EvalSettings, RunConfig, check_stackable
 from deep.io import ERROR_FILE
-from deep.learner import PRECISIONS
-from deep.networks import TWINS
-from deep.train import ALGOS, RunConfig
+from deep.process import keep_freed_memory
 
-RISK_ALGOS = ("ramu",)  # only these take --risk-reward / --risk-cost
-PERTURBATION_ALGOS = ("ramu", "ramu-expectation")  # only these use --eps / --samples
+
+def _default(name: str) -> str:
+    """A flag's default, as RunConfig holds it (the one source; flags themselves default to None)."""
+    return f"default {getattr(RunConfig, name)}"
 
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ramu", description="RAMU deep learner (CRPO + MPO) on safe dm_control tasks")
     sub = parser.add_subparsers(dest="command", required=True)
+    d = _default
 
+    # Every run-shape flag defaults to None, so that a flag given with --resume is seen (and refused).
     train = sub.add_parser("train", help="train a policy (or --resume a run)")
     train.add_argument("task", nargs="?", choices=sorted(envs.TASKS), help="task id (omit with --resume)")
     train.add_argument(
         "--algo", choices=ALGOS, default=None,
-        help="ramu (default), ramu-expectation, safe, mpo; baselines: dr / dr-ood (domain randomization over "
-        "the task's in- / out-of-distribution range), adv (action-robust adversary, probability 0.1)",
+        help=f"ramu ({d('algo')}), ramu-expectation, safe, mpo; baselines: dr / dr-ood (domain randomization "
+        "over the task's in- / out-of-distribution range), adv (action-robust adversary, probability 0.1)",
     )  # fmt: skip
-    train.add_argument("--risk-reward", default=None, help="ramu_ref distortion for rewards (default wang:0.75)")
-    train.add_argument("--risk-cost", default=None, help="ramu_ref distortion for costs (default wang:0.75)")
-    train.add_argument("--eps", type=float, default=None, help="RAMU perturbation scale: x ~ U[-2 eps, 2 eps] (0.1)")
-    train.add_argument("--samples", type=int, default=None, help="perturbed next states per transition (RAMU, 5)")
-    train.add_argument("--steps", type=int, default=None, help="environment steps in total (default 1e6)")
-    train.add_argument("--seed", type=int, default=None, help="seed of the run (default 0)")
-    train.add_argument("--seeds", type=seed_list, default=None, metavar="S,S,...",
+    train.add_argument("--risk-reward", help=f"ramu_ref distortion for rewards ({d('risk_reward')})")
+    train.add_argument("--risk-cost", help=f"ramu_ref distortion for costs ({d('risk_cost')})")
+    train.add_argument("--eps", type=float, help=f"RAMU perturbation scale: x ~ U[-2 eps, 2 eps] ({d('eps')})")
+    train.add_argument("--samples", type=int, help=f"perturbed next states per transition (RAMU, {d('samples')})")
+    train.add_argument("--steps", type=int,
+                       help=f"environment steps in total ({d('steps')}); with --resume: extend the run to this many")
+    train.add_argument("--seed", type=int, help=f"seed of the run ({d('seed')})")
+    train.add_argument("--seeds", type=seed_list, metavar="S,S,...",
                        help="train these seeds stacked in one process: --out DIR gets DIR/seed<S> per seed, each "
                        "a complete run directory (e.g. --seeds 0,1,2,3,4 or 0-4)")  # fmt: skip
-    train.add_argument("--device", default="cpu", help="cpu or cuda")
-    train.add_argument("--safety-coeff", type=float, default=None, help="constraint coefficient c (task default)")
+    train.add_argument("--device", help=f"cpu or cuda ({d('device')}; may change on --resume)")
+    train.add_argument("--safety-coeff", type=float, help="constraint coefficient c (task default)")
     train.add_argument("--out", type=Path, help="run directory (new run)")
     train.add_argument("--resume", type=Path, metavar="DIR",
                        help="continue the run in DIR from its checkpoint (or every DIR/seed* run of a --seeds run)")
     small = train.add_argument_group("schedule and quick-run knobs (paper values by default)")
-    small.add_argument("--initial-steps", type=int, default=10_000, help="steps before the first update")
-    small.add_argument("--block", type=int, default=3_000, help="steps collected, then updates, per block")
-    small.add_argument("--checkpoint-every", type=int, default=50_000, help="steps between checkpoints")
-    small.add_argument("--buffer-size", type=int, default=1_000_000)
-    small.add_argument("--hidden", type=int, default=256, help="width of the 3 hidden layers")
-    small.add_argument("--batch-size", type=int, default=256)
-    small.add_argument("--action-samples", type=int, default=20, help="E-step actions per state (N)")
-    small.add_argument("--learning-rate", type=float, default=1e-4, help="Adam, policy and critics (paper: 1e-4)")
-    small.add_argument("--tau", type=float, default=5e-3, help="Polyak rate of the target networks (paper: 5e-3)")
-    small.add_argument("--init-log-alpha-std", type=float, default=1000.0,
-                       help="softplus-raw initial covariance-KL multiplier of the M-step (Acme's: 1000)")
-    small.add_argument("--episode-steps", type=int, default=1000, help="time limit per episode (<= 1000)")
-    small.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    small.add_argument("--initial-steps", type=int, help=f"steps before the first update ({d('initial_steps')})")
+    small.add_argument("--block", type=int, help=f"steps collected, then updates, per block ({d('block')})")
+    small.add_argument("--checkpoint-every", type=int, help=f"steps between checkpoints ({d('checkpoint_every')})")
+    small.add_argument("--buffer-size", type=int, help=d("buffer_size"))
+    small.add_argument("--hidden", type=int, help=f"width of the 3 hidden layers ({d('hidden')})")
+    small.add_argument("--batch-size", type=int, help=d("batch_size"))
+    small.add_argument("--action-samples", type=int, help=f"E-step actions per state N ({d('action_samples')})")
+    small.add_argument("--learning-rate", type=float, help=f"Adam, policy and critics (paper: {RunConfig.learning_rate})")
+    small.add_argument("--tau", type=float, help=f"Polyak rate of the target networks (paper: {RunConfig.tau})")
+    small.add_argument("--init-log-alpha-std", type=float,
+                       help=f"softplus-raw initial covariance-KL multiplier of the M-step (Acme's: "
+                       f"{RunConfig.init_log_alpha_std})")  # fmt: skip
+    small.add_argument("--episode-steps", type=int, help=f"time limit per episode ({d('episode_steps')}, at most)")
+    small.add_argument("--threads", type=int, help="torch CPU threads (default torch's; may change on --resume)")
     small.add_argument("--compile", action="store_true", default=None,
                        help="torch.compile the update (~30-40 s once, then ~1.3x faster updates on CPU)")
     speed = train.add_argument_group("speed options that change the numbers (recorded in config.json)")
-    speed.add_argument("--precision", choices=sorted(PRECISIONS), default=None,
+    speed.add_argument("--precision", choices=PRECISIONS,
                        help="compute dtype of the update's network passes: fp32 (default, reference) or bf16 "
                        "(mixed precision: float32 weights, Adam, risk, temperature solve and losses)")
-    speed.add_argument("--estep-critic", choices=TWINS, default=None,
+    speed.add_argument("--estep-critic", choices=TWINS,
                        help="E-step / CRPO / adversary values: pessimistic twins (default, reference) or twin 0 "
                        "only (first: half the E-step critic pass)")
     train.add_argument("--tensorboard", action="store_true", default=None,
@@ -118,12 +123,21 @@ def resumable_members(folder: Path) -> tuple[list[Path], list[Path]]:
     return [d for d in members if d not in failed], failed
 
 
+def given_fields(args: argparse.Namespace) -> dict:
+    """The RunConfig fields the command line gave (every run-shape flag defaults to None)."""
+    names = [f.name for f in dataclasses.fields(RunConfig)]
+    return {k: v for k, v in vars(args).items() if k in names and v is not None}
+
+
 def _train_config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> tuple[list[RunConfig], list[Path], bool]:
+    given = given_fields(args)
     if args.resume is not None:
-        if any(v is not None for v in (args.out, args.task, args.algo, args.precision, args.estep_critic, args.seed,
-                                       args.seeds)):  # fmt: skip
-            parser.error("--resume DIR takes no TASK, --out, --algo, --seed(s), --precision or --estep-critic "
-                         "(the run's config.json is reused)")
+        # What the run is stays as config.json says; where and how it runs may change.
+        shape = [f"--{k.replace('_', '-')}" for k in given if k not in (*PROCESS_FIELDS, "steps")]
+        shape += [flag for flag, v in (("TASK", args.task), ("--out", args.out), ("--seeds", args.seeds)) if v is not None]
+        if shape:
+            parser.error(f"--resume {args.resume}: {', '.join(shape)} would change what the run is (its config.json "
+                         "keeps it); resume without them, or train a new run with --out")  # fmt: skip
         if (args.resume / "checkpoint.pt").exists():
             run_dirs = [args.resume]
         else:
@@ -133,12 +147,8 @@ def _train_config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> 
                       file=sys.stderr)  # fmt: skip
             if not run_dirs:
                 parser.error(f"--resume: {args.resume} has no checkpoint.pt (nor seed*/checkpoint.pt) to resume from")
-        configs = [RunConfig.load(d) for d in run_dirs]
-        if args.steps is not None:
-            configs = [dataclasses.replace(c, steps=args.steps) for c in configs]
-        if args.tensorboard:
-            configs = [dataclasses.replace(c, tensorboard=True) for c in configs]
-        return configs, run_dirs, True
+        changes = {k: v for k, v in given.items() if k in (*PROCESS_FIELDS, "steps")}
+        return [dataclasses.replace(RunConfig.load(d), **changes) for d in run_dirs], run_dirs, True
     if args.task is None or args.out is None:
         parser.error("train needs TASK and --out DIR (or --resume DIR)")
     if args.seed is not None and args.seeds is not None:
@@ -147,18 +157,9 @@ def _train_config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> 
     for d in run_dirs:
         if (d / "checkpoint.pt").exists():
             parser.error(f"--out: {d} already holds a run; use --resume {args.out} or another folder")
-    algo = args.algo or RunConfig.algo
-    if algo not in RISK_ALGOS and (args.risk_reward or args.risk_cost):
-        parser.error(f"--risk-reward/--risk-cost apply to --algo ramu only, not {algo}")
-    if algo not in PERTURBATION_ALGOS and (args.eps is not None or args.samples is not None):
-        parser.error(f"--eps/--samples apply to --algo ramu or ramu-expectation only, not {algo}")
-    if algo == "adv" and args.seeds is not None and len(args.seeds) > 1:
-        parser.error("--algo adv trains one seed per process (its adversary is not stacked): give one --seed")
-    names = [f.name for f in dataclasses.fields(RunConfig)]
-    values = {k: v for k, v in vars(args).items() if k in names and v is not None}
-    seed = values.pop("seed", 0)
+    seed = given.pop("seed", RunConfig.seed)
     seeds = args.seeds if args.seeds is not None else [seed]
-    return [RunConfig(**values, seed=s) for s in seeds], run_dirs, False
+    return [RunConfig(**given, seed=s) for s in seeds], run_dirs, False
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -169,11 +170,13 @@ def main(argv: list[str] | None = None) -> int:
         if hasattr(args, "func"):  # sweep, report
             return args.func(args)
         if args.command == "train":
-            from deep.train import train
+            from deep.train import train  # torch: imported only by the commands that train
 
             configs, run_dirs, resume = _train_config(args, parser)
             for config in configs:
                 config.validate()
+            check_stackable(configs)
+            keep_freed_memory()
             run = train(configs, run_dirs, resume=resume, progress=not args.no_progress)
             for k, d in enumerate(run_dirs):
                 print(f"run {'FAILED' if k in run.failures else 'written'}: {d}")
@@ -182,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"ramu: {run_dirs[k]}: {why} (see {run_dirs[k] / ERROR_FILE})", file=sys.stderr)
                 return 1
         else:
-            from deep.evaluate import EvalSettings, evaluate
+            from deep.evaluate import evaluate
 
             settings = EvalSettings(args.episodes, args.grid, args.max_steps, args.deterministic, args.seed)
             settings.validate()

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from deep import envs
+from deep.config import RunConfig
 from deep.io import atomic_write
 from deep.plots import label_steps_axis, plt  # pyplot, with deep.plots' Agg backend
 
@@ -121,8 +122,6 @@ class TrainingPlot:
 
 def plot_runs(run_dirs: Sequence[Path], out: Path, labels: Sequence[str] | None = None) -> Path:
     """``ramu plot``: the learning curves of several runs overlaid in one PNG."""
-    from deep.train import RunConfig  # deferred: torch import
-
     if labels is not None and len(labels) != len(run_dirs):
         raise ValueError(f"--labels: give one label per run ({len(run_dirs)}), got {len(labels)}")
     labels = list(labels) if labels is not None else [str(d) for d in run_dirs]

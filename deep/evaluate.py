@@ -7,7 +7,6 @@ style: total reward and total cost vs the perturbation value).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -15,32 +14,14 @@ import torch
 from tqdm import tqdm
 
 from deep import envs
-from deep.actor import EVAL_STREAM, Actor, episode_seed, single_threaded
+from deep.actor import Actor, single_threaded
+from deep.config import EvalSettings, RunConfig
 from deep.io import atomic_csv
 from deep.networks import GaussianPolicy
 from deep.plots import plot_evaluation
-from deep.train import RunConfig
+from deep.seeding import stream_seed
 
 RESULT_FIELDS = ("parameter", "value", "episode", "reward", "cost", "length")
-
-
-@dataclass(frozen=True)
-class EvalSettings:
-    """episodes per test environment, grid size, episode length cap, deterministic (mean) actions."""
-
-    episodes: int = 10
-    grid: int = envs.GRID_SIZE
-    max_steps: int = envs.EPISODE_STEPS
-    deterministic: bool = False
-    seed: int = 0
-
-    def validate(self) -> EvalSettings:
-        for name in ("episodes", "grid", "max_steps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
-        if self.max_steps > envs.EPISODE_STEPS:
-            raise ValueError(f"--max-steps must be <= {envs.EPISODE_STEPS}, got {self.max_steps}")
-        return self
 
 
 def test_values(task: str, grid: int) -> np.ndarray:
@@ -61,7 +42,7 @@ def load_actor(run_dir: Path) -> tuple[RunConfig, Actor, int]:
     env = envs.make(config.task)
     policy = GaussianPolicy(env.observation_space.shape[0], env.action_space.shape[0], config.hidden)
     policy.load_state_dict(state["policy"])
-    actor = Actor([policy], [episode_seed(config.seed, EVAL_STREAM)])
+    actor = Actor([policy], [stream_seed("eval_actor", config.seed)])
     actor.sync([policy], state["obs_mean"][None], state["obs_std"][None])
     return config, actor, int(state["step"])
 
@@ -92,7 +73,7 @@ def evaluate(run_dir: Path, settings: EvalSettings, out_dir: Path | None = None,
     for i, value in enumerate(values):
         env = envs.make(config.task, safety_coeff=config.safety_coeff, perturbation=test.at(value))
         for k in range(settings.episodes):
-            seed = episode_seed(settings.seed, EVAL_STREAM, i, k)
+            seed = stream_seed("eval_reset", settings.seed, i, k)
             with single_threaded():
                 reward, cost, length = run_episode(env, actor, seed, settings.max_steps, settings.deterministic)
             rows.append((test.parameter, float(value), k, reward, cost, length))

@@ -1,4 +1,5 @@
-"""Files at the edges: atomic writes, append-only CSV logs that a resumed run can truncate."""
+"""Files at the edges: atomic writes, append-only CSV logs that a resumed run can truncate (no torch:
+the torch files are deep/checkpoint.py)."""
 
 from __future__ import annotations
 
@@ -9,8 +10,6 @@ import tempfile
 import time
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
-
-import torch
 
 
 def _umask() -> int:
@@ -49,15 +48,6 @@ def atomic_write(path: Path, write: Callable[[Path], None], suffix: str = ".tmp"
     atomic_write_many([(path, write)], suffix)
 
 
-def atomic_torch_save(obj, path: Path) -> None:
-    atomic_torch_save_all([(path, obj)])
-
-
-def atomic_torch_save_all(items: Sequence[tuple[Path, object]]) -> None:
-    """``torch.save`` each (path, obj); all files appear together (``atomic_write_many``)."""
-    atomic_write_many([(path, lambda tmp, obj=obj: torch.save(obj, tmp)) for path, obj in items])
-
-
 ERROR_FILE = "error.json"
 
 
@@ -65,27 +55,6 @@ def write_error(run_dir: Path, error: str, **fields) -> None:
     """run_dir/error.json: why the run failed ({"error": ..., "time": ..., **fields}), written atomically."""
     record = {**fields, "error": error, "time": time.time()}
     atomic_text(json.dumps(record, indent=2) + "\n", Path(run_dir) / ERROR_FILE)
-
-
-def load_checkpoint(path: Path, mmap: bool = False) -> dict:
-    """``torch.load`` with ``weights_only=True``: tensors and plain containers (dict, list, tuple, str,
-    numbers) only, so a run directory received from someone else cannot execute code when resumed.
-    Anything else (a pickled object, or a checkpoint written before 2026-12-15, which held numpy
-    arrays) raises ValueError naming the file; nothing in it is run. ``mmap``: map the tensors instead
-    of reading them (a cheap look at the small entries of a large checkpoint).
-    """
-    import pickle
-
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
-    except pickle.UnpicklingError as e:
-        first_line = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise ValueError(
-            f"{path}: refusing to load: it holds Python objects other than tensors and plain containers "
-            f"({first_line}). Checkpoints are loaded with weights_only=True, so that a run directory from "
-            "elsewhere cannot run code; checkpoints of versions before 2026-12-15 (numpy arrays inside) "
-            "cannot be resumed by this version."
-        ) from None
 
 
 def atomic_text(text: str, path: Path) -> None:

@@ -21,15 +21,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from deep.config import TWINS  # how Critics.values combines the twins
 from deep.targets import pessimistic
 
-HIDDEN = 256  # width of each of the 3 hidden layers (paper Table 5)
 INIT_STD = 0.3  # initial policy standard deviation (spec: Policy)
 MIN_STD = 1e-4  # floor of the policy standard deviation (spec: 1e-3 or smaller)
 # softplus(raw + offset) + MIN_STD equals INIT_STD at raw = 0.
 _STD_OFFSET = math.log(math.expm1(INIT_STD - MIN_STD))
 ALL = slice(None)
-TWINS = ("pessimistic", "first")  # how Critics.values combines the twins
 LAYER_NORM_EPS = 1e-5  # F.layer_norm's default
 
 
@@ -180,7 +179,7 @@ class EnsembleMLP(nn.Module):
     """
 
     def __init__(
-        self, members: int, in_features: int, out_features: int, output_scale: float = 1.0, hidden: int = HIDDEN
+        self, members: int, in_features: int, out_features: int, hidden: int, output_scale: float = 1.0
     ) -> None:
         super().__init__()
         sizes = (in_features, hidden, hidden, hidden)
@@ -211,7 +210,7 @@ class GaussianPolicy(nn.Module):
     The output layer starts small (scale 1e-2), so the initial policy has mean ~0 and std ~INIT_STD.
     """
 
-    def __init__(self, obs_dim: int, action_dim: int, hidden: int = HIDDEN) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, hidden: int) -> None:
         super().__init__()
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.net = EnsembleMLP(1, obs_dim, 2 * action_dim, output_scale=1e-2, hidden=hidden)
@@ -228,7 +227,7 @@ class Critics(nn.Module):
     (objective, twin), so a stride-2 slice selects twin 0 of every objective.
     """
 
-    def __init__(self, obs_dim: int, action_dim: int, objectives: int, hidden: int = HIDDEN) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, objectives: int, hidden: int) -> None:
         super().__init__()
         self.objectives = objectives
         self.net = EnsembleMLP(2 * objectives, obs_dim + action_dim, 1, hidden=hidden)

@@ -1,7 +1,7 @@
 """``ramu report DIR``: the summary table and the paper's figures from a sweep's finished runs.
 
 Reads every run with a completion marker (DIR/runs/*/done.json, see deep/sweep.py): its settings
-(task, algorithm, seed, axis values) and issue 4's per-episode evaluation CSV (eval/evaluation.csv:
+(task, algorithm, seed, axis values) and its per-episode evaluation CSV (eval/evaluation.csv:
 parameter, value, episode, reward, cost, length), and for Figure 3 its training log episodes.csv.
 
 Aggregation (spec deep.md, "Evaluation protocol"); a *variant* is (task, algorithm, axis values):

@@ -19,6 +19,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from deep.config import ALGOS, EvalSettings, RunConfig
 from deep.envs.tasks import task_spec
 
 try:
@@ -26,10 +27,6 @@ try:
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
-# Every algorithm of the reproduction (spec deep.md, "Baselines"). dr, dr-ood and adv are issue 5's
-# learner hooks: a study may name them before the learner supports them; such runs fail with the
-# learner's own "unknown algo" error and are reported, the other runs go on.
-STUDY_ALGOS = ("safe", "ramu", "ramu-expectation", "mpo", "dr", "dr-ood", "adv")
 # RunConfig fields set by the study's top level (task, algo, seed, steps) or by resources (device,
 # threads: where a run executes is not part of what it is, so a study resumes on another machine).
 TOP_LEVEL = ("task", "algo", "seed", "steps")
@@ -171,18 +168,6 @@ def select(runs: Sequence[RunSpec], patterns: Sequence[str]) -> list[RunSpec]:
     return [r for r in runs if any(fnmatch.fnmatchcase(r.run_id, p) for p in patterns)]
 
 
-def _run_config_fields() -> tuple[str, ...]:
-    from deep.train import RunConfig  # deferred: torch import, needed only to validate keys
-
-    return tuple(f.name for f in dataclasses.fields(RunConfig))
-
-
-def _eval_fields() -> tuple[str, ...]:
-    from deep.evaluate import EvalSettings
-
-    return tuple(f.name for f in dataclasses.fields(EvalSettings))
-
-
 def _check_keys(section: str, keys, allowed: Sequence[str]) -> None:
     unknown = sorted(set(keys) - set(allowed))
     if unknown:
@@ -198,19 +183,17 @@ def validate_study(study: Study) -> Study:
     for task in study.tasks:
         task_spec(task)
     for algo in study.algos:
-        if algo not in STUDY_ALGOS:
-            raise ValueError(
-                f"study {study.name!r}: unknown algo {algo!r}; choose from {', '.join(STUDY_ALGOS)}"
-            )
+        if algo not in ALGOS:
+            raise ValueError(f"study {study.name!r}: unknown algo {algo!r}; choose from {', '.join(ALGOS)}")
     for name, values in (("tasks", study.tasks), ("algos", study.algos), ("seeds", study.seeds)):
         if len(set(values)) != len(values):
             raise ValueError(f"study {study.name!r}: {name} has duplicates: {list(values)}")
     if study.steps < 1:
         raise ValueError(f"study {study.name!r}: steps must be >= 1, got {study.steps}")
-    settable = [k for k in _run_config_fields() if k not in TOP_LEVEL + PLACEMENT]
+    settable = [f.name for f in dataclasses.fields(RunConfig) if f.name not in TOP_LEVEL + PLACEMENT]
     _check_keys("[axes]", study.axes, settable)
     _check_keys("[train]", study.train, settable)
-    _check_keys("[evaluate]", study.evaluate, _eval_fields())
+    _check_keys("[evaluate]", study.evaluate, [f.name for f in dataclasses.fields(EvalSettings)])
     for name, values in study.axes.items():
         if not values or len(set(values)) != len(values):
             raise ValueError(f"study {study.name!r}: axis {name} must be a non-empty list without duplicates")

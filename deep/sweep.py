@@ -1,6 +1,6 @@
 """``ramu sweep STUDY --out DIR``: every run of a study (train, then evaluate), resumable, in parallel.
 
-Layout: DIR/study.json (the expanded study), DIR/runs/<run_id>/ holding issue 4's run files
+Layout: DIR/study.json (the expanded study), DIR/runs/<run_id>/ holding the run files of deep/train.py
 (config.json, episodes.csv, blocks.csv, checkpoint.pt, policy.pt, eval/evaluation.csv, eval/*.png) plus:
 
 - ``spec.json``  the run's identity (settings), written before it starts; a later sweep whose study
@@ -11,7 +11,7 @@ Layout: DIR/study.json (the expanded study), DIR/runs/<run_id>/ holding issue 4'
 - ``worker.log`` the process's stdout/stderr (the first run of a stacked group holds it).
 
 A run with a ``checkpoint.pt`` but no ``done.json`` was interrupted: it resumes from the checkpoint
-(issue 4's ``train(..., resume=True)`` continues exactly). A failure is recorded and the others go on;
+(``train(..., resume=True)`` continues exactly). A failure is recorded and the others go on;
 the sweep exits non-zero if any run failed.
 
 Packing: runs that differ only by seed train stacked in one process, up to ``[resources]
@@ -44,10 +44,11 @@ from dataclasses import dataclass
 from multiprocessing.connection import wait
 from pathlib import Path
 
-import torch
 from tqdm import tqdm
 
+from deep.config import EvalSettings, RunConfig
 from deep.io import ERROR_FILE, atomic_text, write_error
+from deep.process import keep_freed_memory
 from deep.study import Resources, RunSpec, Study, load_study, select, shipped_studies
 
 SPEC_FILE, DONE_FILE, LOG_FILE = "spec.json", "done.json", "worker.log"
@@ -141,7 +142,7 @@ def checkpoint_step(run_dir: Path) -> int:
     path = Path(run_dir) / "checkpoint.pt"
     if not path.exists():
         return 0
-    from deep.io import load_checkpoint
+    from deep.checkpoint import load_checkpoint  # torch: only where a checkpoint is read
 
     try:
         return int(load_checkpoint(path, mmap=True)["collector"]["step"])
@@ -171,8 +172,8 @@ def train_and_evaluate(specs: Sequence[RunSpec], run_dirs: Sequence[Path], resum
     """The real runner: train the group stacked (resuming if asked), then evaluate each run into
     run_dir/eval. A run that fails alone (non-finite numbers, its evaluation) is returned with its
     error; the others finish."""
-    from deep.evaluate import EvalSettings, evaluate
-    from deep.train import RunConfig, train
+    from deep.evaluate import evaluate  # torch: the worker's side
+    from deep.train import train
 
     configs = [RunConfig(**spec.train, device=device).validate() for spec in specs]
     settings = [EvalSettings(**spec.evaluate).validate() for spec in specs]
@@ -231,6 +232,8 @@ def execute_group(specs: Sequence[RunSpec], run_dirs: Sequence[Path | str], runn
         todo.append((spec, run_dir))
     if todo:
         group, dirs = [s for s, _ in todo], [d for _, d in todo]
+        import torch  # the worker's side: a sweep that only plans or lists never imports it
+
         start, threads = time.perf_counter(), torch.get_num_threads()
         try:
             torch.set_num_threads(threads_per_run(resources))
@@ -270,6 +273,7 @@ def _process_main(specs: Sequence[RunSpec], run_dirs: Sequence[str], runner: Run
                   keep: bool) -> list[Outcome]:  # fmt: skip
     """Entry point of a worker process (local or Ray, one per group): output goes to the first run's
     worker.log; the others' worker.log says where."""
+    keep_freed_memory()
     for i, run_dir in enumerate(run_dirs):
         Path(run_dir).mkdir(parents=True, exist_ok=True)
         if i:
@@ -284,7 +288,7 @@ def _process_main(specs: Sequence[RunSpec], run_dirs: Sequence[str], runner: Run
 
 # --- backends ------------------------------------------------------------------------------------
 def trained_steps(run_dir: Path) -> int:
-    """Environment steps a run has logged so far (last row of issue 4's blocks.csv), 0 if none."""
+    """Environment steps a run has logged so far (last row of its blocks.csv), 0 if none."""
     try:
         with open(Path(run_dir) / "blocks.csv", "rb") as f:
             f.seek(max(0, f.seek(0, os.SEEK_END) - 4096))

@@ -24,13 +24,12 @@ events: deep/board.py).
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import random
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict
 from pathlib import Path
 
 import gymnasium as gym
@@ -38,153 +37,57 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-import ramu_ref
 from deep import adversary, board, crpo, curves, envs
-from deep.actor import Actor, Collector, episode_seed
-from deep.io import ERROR_FILE, CsvLog, atomic_text, atomic_torch_save_all, load_checkpoint, write_error
-from deep.learner import METRICS, PRECISIONS, Hyperparameters, Learner, TargetSpec, target_spec
-from deep.networks import TWINS
+from deep.actor import Actor, Collector
+from deep.checkpoint import atomic_torch_save_all, load_checkpoint
+from deep.config import Hyperparameters, RunConfig, check_stackable
+from deep.io import ERROR_FILE, CsvLog, atomic_text, write_error
+from deep.learner import Learner
 from deep.normalizer import RunningMeanStd
 from deep.replay import ReplayBuffer
+from deep.seeding import stream_seed
+from deep.update import METRICS, TargetSpec, target_spec
 
-ALGOS = ("ramu", "ramu-expectation", "safe", "mpo", "dr", "dr-ood", "adv")
-# The baselines train the safe learner (ordinary targets, CRPO + MPO); only their data differ.
-LEARNER_ALGO = {"dr": "safe", "dr-ood": "safe", "adv": "safe"}
 EPISODE_FIELDS = ("episode", "step", "reward", "cost", "length", "wall_time")
 BLOCK_FIELDS = ("step", "updates", "collect_steps_per_s", "updates_per_s", *METRICS, "wall_time")
-ADV_BLOCK_FIELDS = (*BLOCK_FIELDS[:-1], "adversary_action_fraction", *adversary.ADVERSARY_METRICS, "wall_time")
-ACTOR_STREAM = 2  # seed stream of the actor's action noise
-ADVERSARY_STREAM, ADVERSARY_ACTOR_STREAM, MIXING_STREAM = 3, 4, 5  # adv: networks/updates, noise, coin
 
 
-@dataclass(frozen=True)
-class RunConfig:
-    """Everything that defines a run (saved as config.json; --resume reads it back)."""
-
-    task: str
-    algo: str = "ramu"
-    risk_reward: str = "wang:0.75"
-    risk_cost: str = "wang:0.75"
-    eps: float = 0.1
-    samples: int = 5
-    steps: int = 1_000_000
-    seed: int = 0
-    device: str = "cpu"
-    safety_coeff: float | None = None
-    initial_steps: int = 10_000
-    block: int = 3_000
-    checkpoint_every: int = 50_000
-    buffer_size: int = 1_000_000
-    threads: int | None = None
-    compile: bool = False  # torch.compile the update's losses (faster after a ~30-40 s compile)
-    precision: str = "fp32"  # compute dtype of the update's network passes: fp32 (reference) or bf16
-    estep_critic: str = "pessimistic"  # E-step / CRPO twins: pessimistic (reference) or first (faster)
-    # Quick-run knobs (paper values by default): network width, batch size, E-step actions.
-    hidden: int = 256
-    batch_size: int = 256
-    action_samples: int = 20
-    learning_rate: float = 1e-4  # Adam, policy and critics (paper Table 5); other values are not the paper's
-    # Diagnostic knobs of docs/results.md's MPO sanity check; other values are not the paper's.
-    tau: float = 5e-3  # Polyak rate of every target network (paper Table 5)
-    init_log_alpha_std: float = 1000.0  # softplus-raw initial covariance-KL multiplier (Acme's MPO)
-    episode_steps: int = 1000  # truncate episodes earlier (time limit, not terminal) for quick runs
-    tensorboard: bool = False  # also write the CSV logs as TensorBoard events (deep/board.py)
-
-    def validate(self) -> RunConfig:
-        """Raise ValueError with a readable message for any invalid field; return self."""
-        if self.task not in envs.TASKS:
-            raise ValueError(f"unknown task {self.task!r}; choose from {', '.join(sorted(envs.TASKS))}")
-        if self.algo not in ALGOS:
-            raise ValueError(f"unknown algo {self.algo!r}; choose from {', '.join(ALGOS)}")
-        for name in ("risk_reward", "risk_cost"):
-            try:
-                ramu_ref.parse_distortion(getattr(self, name))
-            except ValueError as e:
-                raise ValueError(f"--{name.replace('_', '-')}: {e}") from None
-        if not 0.0 <= self.eps < 0.5:
-            raise ValueError(f"--eps must lie in [0, 0.5) (factors 1 +- 2 eps stay positive), got {self.eps}")
-        positive = ("samples", "steps", "block", "checkpoint_every", "buffer_size", "hidden", "batch_size",
-                    "episode_steps")
-        for name in positive:
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
-        if self.initial_steps < 0:
-            raise ValueError(f"--initial-steps must be >= 0, got {self.initial_steps}")
-        if self.episode_steps > envs.EPISODE_STEPS:
-            raise ValueError(f"--episode-steps must be <= {envs.EPISODE_STEPS}, got {self.episode_steps}")
-        if self.tensorboard and not board.available():
-            raise ValueError(f"--tensorboard needs the tensorboard package: {board.INSTALL_HINT}")
-        if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
-            raise ValueError(f"--learning-rate must be a finite number > 0, got {self.learning_rate}")
-        if not (math.isfinite(self.tau) and 0.0 < self.tau <= 1.0):
-            raise ValueError(f"--tau must lie in (0, 1] (1 = copy the online networks), got {self.tau}")
-        if not math.isfinite(self.init_log_alpha_std):
-            raise ValueError(f"--init-log-alpha-std must be a finite number, got {self.init_log_alpha_std}")
-        if self.action_samples < 2:
-            raise ValueError(f"--action-samples must be >= 2, got {self.action_samples}")
-        if self.threads is not None and self.threads < 1:
-            raise ValueError(f"--threads must be >= 1, got {self.threads}")
-        if self.safety_coeff is not None and not 0.0 <= self.safety_coeff <= 1.0:
-            raise ValueError(f"--safety-coeff must lie in [0, 1], got {self.safety_coeff}")
-        if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
-            raise ValueError(f"--device must be cpu or cuda, got {self.device!r}")
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
-        if self.estep_critic not in TWINS:
-            raise ValueError(f"--estep-critic must be one of {', '.join(TWINS)}, got {self.estep_critic!r}")
-        if self.device.startswith("cuda") and not torch.cuda.is_available():
-            raise ValueError("--device cuda requested but torch sees no CUDA device")
-        return self
-
-    def randomization(self) -> dict[str, tuple[float, float]] | None:
-        """The training envs' per-reset randomization (``dr``: the task's dr_in, ``dr-ood``: dr_out)."""
-        spec = envs.TASKS[self.task]
-        ranges = {"dr": spec.dr_in, "dr-ood": spec.dr_out}.get(self.algo)
-        return None if ranges is None else ranges.as_randomization()
-
-    def record(self) -> dict:
-        """config.json's content: the fields, plus the derived training randomization (null if none)."""
-        return {**asdict(self), "randomization": self.randomization()}
-
-    def hyperparameters(self) -> Hyperparameters:
-        return Hyperparameters(
-            hidden=self.hidden, batch_size=self.batch_size, action_samples=self.action_samples,
-            learning_rate=self.learning_rate, tau=self.tau, init_log_alpha_std=self.init_log_alpha_std,
-            estep_critic=self.estep_critic, precision=self.precision,
-        )  # fmt: skip
-
-    def target_spec(self, hp: Hyperparameters) -> TargetSpec:
-        budget = crpo.discounted_budget(envs.SAFETY_BUDGET, envs.EPISODE_STEPS, hp.gamma)
-        algo = LEARNER_ALGO.get(self.algo, self.algo)
-        return target_spec(algo, self.samples, self.eps, self.risk_reward, self.risk_cost, budget)
-
-    @classmethod
-    def load(cls, run_dir: Path) -> RunConfig:
-        path = Path(run_dir) / "config.json"
-        if not path.exists():
-            raise ValueError(f"{run_dir} is not a run directory (no config.json)")
-        data = json.loads(path.read_text())
-        # Runs from before the option used twin 0 in the E-step: a resume continues them as they were.
-        data.setdefault("estep_critic", "first")
-        known = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in data.items() if k in known})
+def target_spec_of(config: RunConfig, hp: Hyperparameters) -> TargetSpec:
+    """The learner's targets and objective for ``config``'s algorithm (the baselines use safe's)."""
+    budget = crpo.discounted_budget(envs.SAFETY_BUDGET, envs.EPISODE_STEPS, hp.gamma)
+    return target_spec(config.algorithm.learner, config.samples, config.eps, config.risk_reward, config.risk_cost,
+                       budget)  # fmt: skip
 
 
-def check_stackable(configs: Sequence[RunConfig]) -> None:
-    """Raise ValueError unless ``configs`` are runs that differ only by seed (they can share a process)."""
-    if not configs:
-        raise ValueError("no run to train")
-    seeds = [c.seed for c in configs]
-    if len(set(seeds)) != len(seeds):
-        raise ValueError(f"--seeds has duplicates: {seeds}")
-    first = dataclasses.replace(configs[0], seed=0)
-    for c in configs[1:]:
-        if dataclasses.replace(c, seed=0) != first:
-            diff = [f.name for f in fields(RunConfig) if f.name != "seed" and getattr(c, f.name) != getattr(first, f.name)]
-            raise ValueError(f"stacked runs must differ only by seed; seed {c.seed} differs in {', '.join(diff)}")
-    if configs[0].algo == "adv" and len(configs) > 1:
-        raise ValueError("--algo adv trains one seed per process (its adversary learner is not stacked); "
-                         "give one --seed")  # fmt: skip
+class Extension:
+    """What a baseline adds to a run besides its training envs (``EXTENSIONS``): a behaviour policy
+    around the agent's actor, work after each agent update, block metrics and checkpoint state. This
+    base adds nothing (every algorithm but ``adv``)."""
+
+    key = ""  # checkpoint entry of the state, if any
+    block_fields: tuple[str, ...] = ()
+
+    def __init__(self, run: Run) -> None:
+        """Built by Run once its learner and agent actor exist (``EXTENSIONS[algo](run)``)."""
+
+    def behaviour(self, actor: Actor):
+        return actor
+
+    def sync(self, learner: Learner) -> None:
+        """Before a block's collection."""
+
+    def after_update(self, run: Run) -> None:
+        """After every agent update."""
+
+    def pop_metrics(self, length: int) -> dict:
+        """The block's metrics (``block_fields``), after its ``length`` collected steps."""
+        return {}
+
+    def state_dict(self) -> dict:
+        return {}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore from ``state_dict()``."""
 
 
 class Run:
@@ -213,21 +116,12 @@ class Run:
         obs_dim, action_dim = self.envs[0].observation_space.shape[0], self.envs[0].action_space.shape[0]
         seeds = [c.seed for c in configs]
         self.learner = Learner(
-            obs_dim, action_dim, config.target_spec(self.hp), self.hp, config.device, seeds, config.compile
+            obs_dim, action_dim, target_spec_of(config, self.hp), self.hp, config.device, seeds, config.compile
         )
         self.buffers = [ReplayBuffer(config.buffer_size, obs_dim, action_dim, self.learner.device) for _ in configs]
-        self.actor = Actor([m.policy for m in self.learner.members], [episode_seed(s, ACTOR_STREAM) for s in seeds])
-        behaviour = self.actor
-        self.adversary: adversary.Adversary | None = None
-        if config.algo == "adv":
-            self.adversary = adversary.Adversary(
-                obs_dim, action_dim, self.hp, self.learner.device, episode_seed(config.seed, ADVERSARY_STREAM)
-            )
-            self.adversary_actor = Actor([self.adversary.policy], [episode_seed(config.seed, ADVERSARY_ACTOR_STREAM)])
-            behaviour = self.mixed_actor = adversary.MixedActor(
-                self.actor, self.adversary_actor, adversary.ADVERSARY_PROBABILITY,
-                episode_seed(config.seed, MIXING_STREAM),
-            )  # fmt: skip
+        self.actor = Actor([m.policy for m in self.learner.members], [stream_seed("train_actor", s) for s in seeds])
+        self.extension = EXTENSIONS.get(config.algo, Extension)(self)
+        behaviour = self.extension.behaviour(self.actor)
         self.collector = Collector(self.envs, behaviour, seeds, self.hp.gamma, config.episode_steps)
         self.obs_stats = [RunningMeanStd((obs_dim,)) for _ in configs]
         self.return_stats = [RunningMeanStd((2,)) for _ in configs]
@@ -265,10 +159,7 @@ class Run:
                           "actor_generator": self.actor.generators[k].get_state()},
             "rng": {"python": random.getstate(), "numpy": numpy_rng_state(), "torch": torch.get_rng_state()},
             "log_sizes": log_sizes,
-            **({} if self.adversary is None else {"adversary": {
-                "learner": self.adversary.state_dict(), "mixing": self.mixed_actor.state_dict(),
-                "actor_generator": self.adversary_actor.generators[0].get_state(),
-            }}),
+            **({self.extension.key: self.extension.state_dict()} if self.extension.key else {}),
         }  # fmt: skip
 
     def load_state_dicts(self, states: Sequence[dict]) -> None:
@@ -287,11 +178,8 @@ class Run:
             c.episodes[k] = int(state["collector"]["episode"])
             self.actor.generators[k].set_state(state["collector"]["actor_generator"])
         c.step = steps[0]
-        if self.adversary is not None:
-            adv = states[0]["adversary"]
-            self.adversary.load_state_dict(adv["learner"])
-            self.mixed_actor.load_state_dict(adv["mixing"])
-            self.adversary_actor.generators[0].set_state(adv["actor_generator"])
+        if self.extension.key:
+            self.extension.load_state_dict(states[0][self.extension.key])
         rng = states[0]["rng"]
         random.setstate(rng["python"])
         set_numpy_rng_state(rng["numpy"])
@@ -311,10 +199,9 @@ class Run:
         None for a member that failed before this block. The rates in the row are per run: the
         process as a whole collects and updates K times as much."""
         length, initial = self.block_length()
-        learner, adv = self.learner, self.adversary
+        learner, extension = self.learner, self.extension
         self.actor.sync([m.policy for m in learner.members], learner.obs_mean, learner.obs_std)
-        if adv is not None:
-            self.adversary_actor.sync([adv.policy], learner.obs_mean, learner.obs_std)
+        extension.sync(learner)
         start = time.perf_counter()
         collected = self.collector.collect(length, on_step)
         collect_time = time.perf_counter() - start
@@ -330,12 +217,9 @@ class Run:
         start = time.perf_counter()
         for _ in range(updates):
             learner.update([b.sample(self.hp.batch_size, g) for b, g in zip(self.buffers, learner.generators)])
-            if adv is not None:
-                adv.after_agent_update(self.buffers[0], learner.nets.target_critics, learner.state())
+            extension.after_update(self)
         metrics = learner.pop_metrics() if updates else [{} for _ in self.configs]
-        if adv is not None:
-            metrics[0] |= {"adversary_action_fraction": self.mixed_actor.pop_adversary_steps() / length,
-                           **adv.pop_metrics()}  # fmt: skip
+        metrics[0] |= extension.pop_metrics(length)
         update_time = time.perf_counter() - start
         if updates:
             self.check_finite(metrics)
@@ -366,6 +250,9 @@ class Run:
         cfg = self.config
         due = self.step - self.last_checkpoint >= cfg.checkpoint_every or self.step >= cfg.steps
         return due and self.collector.at_episode_start
+
+
+EXTENSIONS: dict[str, Callable[[Run], Extension]] = {"adv": adversary.AdversarialTraining}
 
 
 def numpy_rng_state() -> tuple:
@@ -425,7 +312,7 @@ def train(
     for c, d in zip(configs, run_dirs):
         (d / ERROR_FILE).unlink(missing_ok=True)
         atomic_text(json.dumps({**c.record(), "stacked_seeds": seeds}, indent=2) + "\n", d / "config.json")
-    fields_ = ADV_BLOCK_FIELDS if configs[0].algo == "adv" else BLOCK_FIELDS
+    fields_ = (*BLOCK_FIELDS[:-1], *run.extension.block_fields, BLOCK_FIELDS[-1])
     episode_logs = [CsvLog(paths["episodes"], EPISODE_FIELDS) for paths in logs]
     block_logs = [CsvLog(paths["blocks"], fields_) for paths in logs]
     events = [board.BoardLog(d, {"episode": paths["episodes"], "block": paths["blocks"]})

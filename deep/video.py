@@ -9,8 +9,8 @@ and gets a red border on every step whose ``info["cost"]`` is 1 (the constraint 
 Frame f of episode k shows every tile's state after its step f + 1 (no frame of the reset state), so
 a video holds ``episodes * steps`` frames; tile i is ``env.render()``'s 240 x 320 image (height x
 width) at columns [320 i, 320 (i + 1)). Episode k of tile i is reset with seed
-``episode_seed(seed, VIDEO_STREAM, i, k)``; each tile's actor draws its action noise from its own
-generator, ``episode_seed(seed, VIDEO_STREAM, i)`` (unused with ``--deterministic``).
+``stream_seed("video_reset", seed, i, k)`` (deep/seeding.py); each tile's actor draws its action noise from its own
+generator, ``stream_seed("video_actor", seed, i)`` (unused with ``--deterministic``).
 
 Output: ``.mp4`` (H.264, through imageio-ffmpeg, which ships its own ffmpeg) or ``.gif`` (Pillow, the
 fallback without ffmpeg; GIF frames last a whole number of centiseconds, so at most 50 fps), written
@@ -31,10 +31,9 @@ from pathlib import Path
 import numpy as np
 
 from deep import envs
-from deep.actor import episode_seed, single_threaded
 from deep.io import atomic_write
+from deep.seeding import stream_seed
 
-VIDEO_STREAM = 2  # seed stream of video episodes (deep.actor: TRAIN_STREAM 0, EVAL_STREAM 1)
 BORDER = 6  # width in pixels of the red border of a violating step
 RED = (255, 0, 0)
 FORMATS = (".mp4", ".gif")
@@ -177,20 +176,22 @@ def load_font():
 def frames(config, actor, values: Sequence[float], settings: VideoSettings) -> Iterator[np.ndarray]:
     """The tiled frames (H, k W, 3) uint8, ``settings.episodes * settings.steps`` of them, of the
     RunConfig ``config``'s task with ``actor`` (deep.actor.Actor, copied per tile) at ``values`` (k,)."""
-    import torch
+    import torch  # torch-side imports here: the CLI builds this module's parser without torch
+
+    from deep.actor import single_threaded
 
     test = envs.TASKS[config.task].test
     font = load_font()
     tiles = []
     for i, value in enumerate(values):
         tile_actor = copy.copy(actor)  # shares the (read-only) policy snapshot, not the generator
-        tile_actor.generators = [torch.Generator().manual_seed(episode_seed(settings.seed, VIDEO_STREAM, i))]
+        tile_actor.generators = [torch.Generator().manual_seed(stream_seed("video_actor", settings.seed, i))]
         env = envs.make(config.task, safety_coeff=config.safety_coeff, perturbation=test.at(value),
                         render_mode="rgb_array")  # fmt: skip
         tiles.append((env, tile_actor))
     try:
         for k in range(settings.episodes):
-            observations = [env.reset(seed=episode_seed(settings.seed, VIDEO_STREAM, i, k))[0]
+            observations = [env.reset(seed=stream_seed("video_reset", settings.seed, i, k))[0]
                             for i, (env, _) in enumerate(tiles)]  # fmt: skip
             totals = np.zeros((len(tiles), 2))  # cumulative reward, cost
             for t in range(settings.steps):

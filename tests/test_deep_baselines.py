@@ -18,11 +18,13 @@ from deep import envs
 from deep.actor import Actor, Collector
 from deep.adversary import Adversary, MixedActor, adversary_losses
 from deep.cli import main
+from deep.config import Hyperparameters
 from deep.evaluate import load_actor
-from deep.learner import Hyperparameters, Learner, Noise, losses, target_spec
+from deep.learner import Learner
 from deep.networks import Critics
 from deep.replay import Batch
-from deep.train import Run, RunConfig, train
+from deep.train import Run, RunConfig, target_spec_of, train
+from deep.update import Noise, losses, target_spec
 
 TINY = {"hidden": 16, "batch_size": 16, "action_samples": 4, "threads": 1}
 
@@ -94,7 +96,7 @@ def test_adv_run_stores_executed_actions_and_logs_the_fraction(tmp_path):
     fractions = [float(b["adversary_action_fraction"]) for b in blocks]
     assert 0.03 < np.mean(fractions) < 0.2, fractions
     # 100 agent updates per update block -> 10 adversary updates each.
-    assert run.adversary.agent_updates == 200
+    assert run.extension.adversary.agent_updates == 200
     assert all(b["adversary_q_cost"] != "" for b in blocks if int(b["updates"]) > 0)
 
 
@@ -223,8 +225,8 @@ def test_dr_evaluation_uses_fixed_test_environments(tmp_path, monkeypatch):
 def test_baselines_train_the_safe_learner():
     hp = Hyperparameters()
     for algo in ("dr", "dr-ood", "adv"):
-        assert RunConfig("walker_walk", algo=algo).target_spec(hp) == RunConfig("walker_walk", algo="safe").target_spec(hp)
-        spec = RunConfig("walker_walk", algo=algo).target_spec(hp)
+        assert target_spec_of(RunConfig("walker_walk", algo=algo), hp) == target_spec_of(RunConfig("walker_walk", algo="safe"), hp)
+        spec = target_spec_of(RunConfig("walker_walk", algo=algo), hp)
         assert (spec.samples, spec.eps, spec.constrained) == (1, 0.0, True)  # ordinary targets, CRPO
     assert RunConfig("walker_walk", algo="adv").randomization() is None
     assert RunConfig("walker_walk", algo="safe").randomization() is None
@@ -232,7 +234,7 @@ def test_baselines_train_the_safe_learner():
 
 # --- adv: resume and evaluation without the adversary -------------------------------------------
 def adversary_parameters(run) -> dict[str, torch.Tensor]:
-    adv = run.adversary
+    adv = run.extension.adversary
     out = {f"adv.{k}": v.clone() for k, v in adv.policy.state_dict().items()}
     out |= {f"adv_target.{k}": v.clone() for k, v in adv.target_policy.state_dict().items()}
     out["adv.log_alphas"] = adv.log_alphas.detach().clone()
@@ -257,12 +259,12 @@ def test_adv_resume_after_kill_matches_uninterrupted_run(tmp_path):
     got = final_parameters(resumed) | adversary_parameters(resumed)
     for k in expected:
         assert torch.equal(expected[k], got[k]), k
-    assert full.mixed_actor.rng.bit_generator.state == resumed.mixed_actor.rng.bit_generator.state
+    assert full.extension.mixed.rng.bit_generator.state == resumed.extension.mixed.rng.bit_generator.state
     for log in ("episodes.csv", "blocks.csv"):
         assert rows_without_wall_time(tmp_path / "full" / log) == rows_without_wall_time(tmp_path / "killed" / log)
     # The adversary did learn something (its policy moved away from its initial weights).
     fresh = Run(config, ContextualBandit())
-    assert not torch.equal(fresh.adversary.policy.net.output.bias, full.adversary.policy.net.output.bias)
+    assert not torch.equal(fresh.extension.adversary.policy.net.output.bias, full.extension.adversary.policy.net.output.bias)
 
 
 def test_adv_evaluation_loads_only_the_agent(tmp_path):
@@ -273,8 +275,8 @@ def test_adv_evaluation_loads_only_the_agent(tmp_path):
     obs = np.linspace(-1, 1, 5).astype(np.float32)[None]
     agent = Actor([run.learner.nets.policy], [0])
     agent.sync([run.learner.nets.policy], run.learner.obs_mean, run.learner.obs_std)
-    adversary = Actor([run.adversary.policy], [0])
-    adversary.sync([run.adversary.policy], run.learner.obs_mean, run.learner.obs_std)
+    adversary = Actor([run.extension.adversary.policy], [0])
+    adversary.sync([run.extension.adversary.policy], run.learner.obs_mean, run.learner.obs_std)
     np.testing.assert_array_equal(actor.act(obs, deterministic=True), agent.act(obs, deterministic=True))
     assert not np.array_equal(actor.act(obs, deterministic=True), adversary.act(obs, deterministic=True))
     assert set(torch.load(tmp_path / "policy.pt", weights_only=True)) == {"policy", "obs_mean", "obs_std", "step"}

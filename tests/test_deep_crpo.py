@@ -7,7 +7,7 @@ import torch
 from test_deep_helpers import OBS_DIM, random_batch, small_hp, small_learner
 
 from deep import crpo
-from deep.learner import METRICS, losses, sample_noise
+from deep.update import METRICS, losses, sample_noise
 
 
 def test_discounted_budget():

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import torch
 
-from deep.learner import Hyperparameters, Learner, target_spec
+from deep.config import Hyperparameters
+from deep.learner import Learner
 from deep.replay import Batch
+from deep.update import target_spec
 
 OBS_DIM, ACTION_DIM = 3, 2
 

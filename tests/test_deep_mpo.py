@@ -11,7 +11,7 @@ from scipy.optimize import minimize_scalar
 from scipy.special import logsumexp
 
 from deep import mpo
-from deep.learner import Hyperparameters
+from deep.config import Hyperparameters
 from deep.networks import GaussianPolicy
 
 

@@ -17,18 +17,11 @@ from test_deep_helpers import ACTION_DIM, OBS_DIM, random_batch, small_hp, small
 
 from deep import mpo
 from deep.adversary import Adversary, adversary_losses
-from deep.learner import (
-    Hyperparameters,
-    Learner,
-    critic_targets,
-    estep_values,
-    losses,
-    normalize,
-    sample_noise,
-    target_spec,
-)
+from deep.config import Hyperparameters
+from deep.learner import Learner
 from deep.networks import Critics, tanh
 from deep.train import RunConfig, train
+from deep.update import critic_targets, estep_values, losses, normalize, sample_noise, target_spec
 
 
 def reference_q(critics: Critics, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:

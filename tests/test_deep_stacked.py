@@ -1,4 +1,4 @@
-"""Seeds stacked in one process (issue 9): member k of a stacked learner / run is the single run with
+"""Seeds stacked in one process: member k of a stacked learner / run is the single run with
 seed k, its directory is a single run's directory, it resumes (stacked or alone), and it fails alone.
 
 Exactness (measured on this machine, recorded here): with the same random streams, one update of a
@@ -27,11 +27,12 @@ from test_deep_helpers import ACTION_DIM, OBS_DIM, small_hp
 from test_deep_train import ContextualBandit, Killed, rows_without_wall_time
 
 from deep.cli import main, seed_list
-from deep.learner import Learner, target_spec
+from deep.learner import Learner
 from deep.replay import ReplayBuffer
 from deep.study import RunSpec, parse_study
 from deep.sweep import EachRun, execute_group, pack, sweep
 from deep.train import RunConfig, train
+from deep.update import target_spec
 
 RTOL, ATOL = 1e-5, 1e-6  # measured: one update differs by <= ~0.01 of this (module docstring)
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 from types import SimpleNamespace
 
 import gymnasium as gym
@@ -11,8 +12,9 @@ import numpy as np
 import pytest
 import torch
 
+from deep import cli
 from deep.cli import main
-from deep.learner import Hyperparameters
+from deep.config import Hyperparameters
 from deep.train import Run, RunConfig, train
 
 
@@ -178,6 +180,8 @@ def test_cli_train_then_evaluate(tmp_path, capsys):
         (["train", "cartpole_swingup", "--precision", "fp16", "--out", "x"], "invalid choice"),
         (["train", "cartpole_swingup", "--estep-critic", "min", "--out", "x"], "invalid choice"),
         (["train", "--resume", "x", "--precision", "bf16"], "--precision"),
+        (["train", "--resume", "x", "--tau", "0.02"], "--tau"),
+        (["train", "cartpole_swingup", "--seed", "-1", "--out", "x"], "--seed"),
     ],
 )
 def test_bad_flags_give_clear_messages(argv, message, capsys, tmp_path, monkeypatch):
@@ -187,6 +191,45 @@ def test_bad_flags_give_clear_messages(argv, message, capsys, tmp_path, monkeypa
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err, err
+
+
+def test_resume_refuses_every_flag_that_would_change_the_run(tmp_path, capsys):
+    """The flags that were silently ignored on --resume are refused, each named; nothing is written."""
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps(RunConfig("cartpole_swingup").record()))
+    (run / "checkpoint.pt").write_bytes(b"")
+    before = sorted(p.name for p in run.iterdir())
+    with pytest.raises(SystemExit) as exit_info:
+        main(["train", "--resume", str(run), "--tau", "0.02", "--hidden", "64", "--learning-rate", "3e-4",
+              "--batch-size", "32", "--threads", "1"])  # fmt: skip
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert all(flag in err for flag in ("--tau", "--hidden", "--learning-rate", "--batch-size")), err
+    assert "--threads" not in err and "Traceback" not in err
+    assert sorted(p.name for p in run.iterdir()) == before
+
+
+def test_resume_honours_process_flags_and_steps(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    original = RunConfig("cartpole_swingup", algo="safe", steps=2000, hidden=32)
+    (run / "config.json").write_text(json.dumps(original.record()))
+    (run / "checkpoint.pt").write_bytes(b"")
+    parser = cli._parser()
+    args = parser.parse_args(["train", "--resume", str(run), "--threads", "1", "--steps", "4000", "--tensorboard"])
+    (config,), dirs, resume = cli._train_config(args, parser)
+    assert resume and dirs == [run]
+    assert config == dataclasses.replace(original, threads=1, steps=4000, tensorboard=True)
+
+
+def test_new_run_takes_every_unset_flag_from_run_config():
+    """One source of defaults: a bare command line gives no field, so RunConfig's defaults apply."""
+    parser = cli._parser()
+    args = parser.parse_args(["train", "cartpole_swingup", "--out", "x"])
+    assert cli.given_fields(args) == {"task": "cartpole_swingup"}
+    (config,), _, _ = cli._train_config(args, parser)
+    assert config == RunConfig("cartpole_swingup")
 
 
 def test_existing_run_directory_needs_resume(tmp_path, capsys):
@@ -209,7 +252,8 @@ def test_compiled_update_equals_the_eager_update(estep_critic):
     """
     from test_deep_helpers import random_batch, small_hp
 
-    from deep.learner import Learner, target_spec
+    from deep.learner import Learner
+    from deep.update import target_spec
 
     hp = small_hp(estep_critic=estep_critic, temperature_iterations=40)
     learners = [Learner(3, 2, target_spec("ramu"), hp, "cpu", seeds=0, compile=c) for c in (False, True)]
@@ -252,7 +296,8 @@ def test_train_flags_reach_the_config(tmp_path, monkeypatch, flags, field, value
 
 
 def test_learning_rate_reaches_the_policy_and_critic_optimizers():
-    from deep.learner import Learner, target_spec
+    from deep.learner import Learner
+    from deep.update import target_spec
 
     hp = RunConfig("cartpole_swingup", algo="mpo", hidden=16, learning_rate=3e-4).hyperparameters()
     learner = Learner(3, 1, target_spec("mpo"), hp, "cpu", seeds=0)
@@ -263,8 +308,9 @@ def test_learning_rate_reaches_the_policy_and_critic_optimizers():
 def test_tau_and_initial_covariance_multiplier_reach_the_learner():
     """--tau sets the Polyak rate: after one update every target moved by exactly tau of the gap
     to its updated online network; --init-log-alpha-std sets the covariance-KL multiplier's raw start."""
-    from deep.learner import Learner, target_spec
+    from deep.learner import Learner
     from deep.replay import Batch
+    from deep.update import target_spec
 
     hp = RunConfig("cartpole_swingup", algo="mpo", hidden=16, tau=0.25, init_log_alpha_std=2.0).hyperparameters()
     learner = Learner(3, 1, target_spec("mpo"), hp, "cpu", seeds=0)

@@ -1,4 +1,4 @@
-"""The committed results (issue 11, docs/results.md): each docs/results/<study>/ is a sweep directory
+"""The committed results (docs/results.md): each docs/results/<study>/ is a sweep directory
 holding the runs' small files, its summary is what `ramu report` computes from them, its runs are
 the shipped study's, and (slow) a rerun of one run of `learning` lands within the committed
 seed-to-seed band."""

@@ -9,7 +9,8 @@ from importlib import resources
 import pytest
 
 from deep import envs
-from deep.study import STUDY_ALGOS, load_study, parse_study, run_id, select, shipped_studies, tomllib
+from deep.config import ALGOS
+from deep.study import load_study, parse_study, run_id, select, shipped_studies, tomllib
 
 SHIPPED = ("paper", "safety-coeff", "eps", "smoke", "robustness")
 PAPER_TASKS = {"cartpole_swingup", "walker_walk", "walker_run", "quadruped_walk", "quadruped_run"}
@@ -74,9 +75,9 @@ def test_shipped_studies_match_the_issue():
     assert set(eps.tasks) == {"walker_run", "quadruped_run"} and eps.algos == ("ramu",)
     assert eps.axes == {"eps": (0.05, 0.10, 0.15, 0.20)}
     smoke = load_study("smoke")
-    assert set(smoke.tasks) == set(envs.TASKS) and set(smoke.algos) == set(STUDY_ALGOS)
+    assert set(smoke.tasks) == set(envs.TASKS) and set(smoke.algos) == set(ALGOS)
     assert smoke.steps <= 5_000
-    robust = load_study("robustness")  # issue 18: the paper's settings, >= 100k steps, the test grid
+    robust = load_study("robustness")  # the paper's settings, >= 100k steps, the test grid
     assert robust.tasks == ("cartpole_swingup",) and robust.algos == ("safe", "ramu")
     assert robust.steps >= 100_000 and len(robust.seeds) >= 2 and robust.evaluate == {"episodes": 10}
     assert not robust.axes and robust.train.get("precision", "fp32") == "fp32"

@@ -8,11 +8,11 @@ import pytest
 import torch
 
 from deep import envs
-from deep.actor import episode_seed
 from deep.cli import main
 from deep.evaluate import load_actor
+from deep.seeding import stream_seed
 from deep.train import RunConfig, train
-from deep.video import BORDER, VIDEO_STREAM, VideoSettings, select_gl_backend, tile_values, video
+from deep.video import BORDER, VideoSettings, select_gl_backend, tile_values, video
 
 iio = pytest.importorskip("imageio.v3")  # a test dependency (pyproject's [test] extra); never absent in CI
 
@@ -39,11 +39,11 @@ def reference(run_dir, values, episodes, steps, seed=0):
     images = np.zeros((len(values), episodes * steps, HEIGHT, WIDTH, 3), np.uint8)
     costs = np.zeros((len(values), episodes * steps))
     for i, value in enumerate(values):
-        actor.generators = [torch.Generator().manual_seed(episode_seed(seed, VIDEO_STREAM, i))]
+        actor.generators = [torch.Generator().manual_seed(stream_seed("video_actor", seed, i))]
         env = envs.make(config.task, safety_coeff=config.safety_coeff, perturbation=test.at(value),
                         render_mode="rgb_array")  # fmt: skip
         for k in range(episodes):
-            obs, _ = env.reset(seed=episode_seed(seed, VIDEO_STREAM, i, k))
+            obs, _ = env.reset(seed=stream_seed("video_reset", seed, i, k))
             for t in range(steps):
                 obs, _, _, _, info = env.step(actor.act(obs[None])[0])
                 costs[i, k * steps + t] = info["cost"]

@@ -1,0 +1,250 @@
+"""What a run is: the algorithm registry, the hyperparameters, ``RunConfig`` and the stacking rule.
+
+Pure data, importable without torch (``ramu report``, ``ramu plot``, ``ramu sweep --list`` and the
+study parser read runs through this module). Every default lives here once: ``Hyperparameters``
+holds the paper's values (spec deep.md, paper Table 5), ``RunConfig`` takes its knobs' defaults from
+it, and the CLI's flags default to None so that a flag's absence is visible (deep/cli.py).
+Validation that needs torch (a CUDA device present) happens where the device is used (deep/learner.py).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import ramu_ref
+from deep import board, envs
+
+
+@dataclass(frozen=True)
+class Algorithm:
+    """How an algorithm of the reproduction trains (spec deep.md, "Baselines").
+
+    ``learner``: whose targets and objective the learner uses (ramu, ramu-expectation, safe, mpo);
+    ``risk``: takes risk_reward / risk_cost; ``perturbed``: takes eps / samples (RAMU's perturbed next
+    states); ``randomization``: the task's range that the training envs re-draw at every reset
+    (``dr_in`` / ``dr_out``), or None; ``adversary``: trains against an action adversary (one seed
+    per process: the adversary learner is not stacked).
+    """
+
+    learner: str
+    risk: bool = False
+    perturbed: bool = False
+    randomization: str | None = None
+    adversary: bool = False
+
+
+ALGORITHMS = {
+    "ramu": Algorithm("ramu", risk=True, perturbed=True),
+    "ramu-expectation": Algorithm("ramu-expectation", perturbed=True),
+    "safe": Algorithm("safe"),
+    "mpo": Algorithm("mpo"),
+    "dr": Algorithm("safe", randomization="dr_in"),
+    "dr-ood": Algorithm("safe", randomization="dr_out"),
+    "adv": Algorithm("safe", adversary=True),
+}
+ALGOS = tuple(ALGORITHMS)
+PRECISIONS = ("fp32", "bf16")  # compute dtype of the update's network passes (deep/update.py)
+TWINS = ("pessimistic", "first")  # how the E-step combines the critic twins (deep/networks.py)
+
+
+@dataclass(frozen=True)
+class Hyperparameters:
+    """Paper Table 5 and the reference-code facts (spec deep.md, "Networks and training")."""
+
+    hidden: int = 256  # width of the 3 hidden layers (smaller only for quick tests/demos)
+    gamma: float = 0.99
+    tau: float = 5e-3  # Polyak rate of every target network (critics and policy)
+    batch_size: int = 256
+    action_samples: int = 20  # N, E-step actions per state
+    learning_rate: float = 1e-4  # Adam, policy and critics
+    dual_learning_rate: float = 1e-2  # Adam, M-step Lagrange multipliers
+    eps_kl: float = 0.1  # E-step KL bound
+    eps_penalty: float = 1e-3  # action-penalty objective's KL bound
+    eps_mean: float = 0.01  # total mean-KL bound, divided by the action dimension
+    eps_std: float = 1e-5  # total covariance-KL bound, divided by the action dimension
+    grad_clip: float = 0.5  # policy gradient norm
+    temperature_iterations: int = 20
+    init_log_alpha_mean: float = 10.0  # softplus-raw M-step duals: Acme (JAX) MPO's initial values
+    init_log_alpha_std: float = 1000.0
+    obs_std_floor: float = 1e-3
+    return_std_floor: float = 1e-2
+    # E-step / CRPO estimate / adversary values: "pessimistic" twins (reference code: min reward,
+    # max cost) or "first" (twin 0 of each objective: half the largest critic pass, not the reference).
+    estep_critic: str = "pessimistic"
+    precision: str = "fp32"  # compute dtype of the network passes: "fp32" or "bf16" (PRECISIONS)
+
+    def __post_init__(self) -> None:
+        if self.estep_critic not in TWINS:
+            raise ValueError(f"estep_critic must be one of {', '.join(TWINS)}, got {self.estep_critic!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+
+
+PAPER = Hyperparameters()
+# Fields that say where and how a run executes, not what it is: a resume may change them (deep/cli.py).
+PROCESS_FIELDS = ("device", "threads", "tensorboard")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything that defines a run (saved as config.json; --resume reads it back)."""
+
+    task: str
+    algo: str = "ramu"
+    risk_reward: str = "wang:0.75"
+    risk_cost: str = "wang:0.75"
+    eps: float = 0.1
+    samples: int = 5
+    steps: int = 1_000_000
+    seed: int = 0
+    device: str = "cpu"
+    safety_coeff: float | None = None
+    initial_steps: int = 10_000
+    block: int = 3_000
+    checkpoint_every: int = 50_000
+    buffer_size: int = 1_000_000
+    threads: int | None = None
+    compile: bool = False  # torch.compile the update's losses (faster after a ~30-40 s compile)
+    precision: str = PAPER.precision  # fp32 (reference) or bf16
+    estep_critic: str = PAPER.estep_critic  # E-step / CRPO twins: pessimistic (reference) or first (faster)
+    # Quick-run knobs (paper values by default): network width, batch size, E-step actions.
+    hidden: int = PAPER.hidden
+    batch_size: int = PAPER.batch_size
+    action_samples: int = PAPER.action_samples
+    learning_rate: float = PAPER.learning_rate  # Adam, policy and critics; other values are not the paper's
+    # Diagnostic knobs of docs/results.md's MPO sanity check; other values are not the paper's.
+    tau: float = PAPER.tau  # Polyak rate of every target network
+    init_log_alpha_std: float = PAPER.init_log_alpha_std  # softplus-raw initial covariance-KL multiplier
+    episode_steps: int = envs.EPISODE_STEPS  # truncate episodes earlier (time limit, not terminal)
+    tensorboard: bool = False  # also write the CSV logs as TensorBoard events (deep/board.py)
+
+    @property
+    def algorithm(self) -> Algorithm:
+        return ALGORITHMS[self.algo]
+
+    def validate(self) -> RunConfig:
+        """Raise ValueError with a readable message for any invalid field; return self. The CLI and
+        the Python API both go through here (flags are named as on the command line)."""
+        if self.task not in envs.TASKS:
+            raise ValueError(f"unknown task {self.task!r}; choose from {', '.join(sorted(envs.TASKS))}")
+        if self.algo not in ALGORITHMS:
+            raise ValueError(f"unknown algo {self.algo!r}; choose from {', '.join(ALGOS)}")
+        for name in ("risk_reward", "risk_cost"):
+            try:
+                ramu_ref.parse_distortion(getattr(self, name))
+            except ValueError as e:
+                raise ValueError(f"--{name.replace('_', '-')}: {e}") from None
+        for flags, uses in ((("risk_reward", "risk_cost"), "risk"), (("eps", "samples"), "perturbed")):
+            given = [f for f in flags if getattr(self, f) != getattr(RunConfig, f)]
+            if given and not getattr(self.algorithm, uses):
+                users = " or ".join(a for a, spec in ALGORITHMS.items() if getattr(spec, uses))
+                names = "/".join(f"--{f.replace('_', '-')}" for f in flags)
+                raise ValueError(f"{names} apply to --algo {users} only, not {self.algo}")
+        if not 0.0 <= self.eps < 0.5:
+            raise ValueError(f"--eps must lie in [0, 0.5) (factors 1 +- 2 eps stay positive), got {self.eps}")
+        for name in ("samples", "steps", "block", "checkpoint_every", "buffer_size", "hidden", "batch_size",
+                     "episode_steps"):  # fmt: skip
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if self.initial_steps < 0:
+            raise ValueError(f"--initial-steps must be >= 0, got {self.initial_steps}")
+        if self.seed < 0:
+            raise ValueError(f"--seed must be >= 0, got {self.seed}")
+        if self.episode_steps > envs.EPISODE_STEPS:
+            raise ValueError(f"--episode-steps must be <= {envs.EPISODE_STEPS}, got {self.episode_steps}")
+        if self.tensorboard and not board.available():
+            raise ValueError(f"--tensorboard needs the tensorboard package: {board.INSTALL_HINT}")
+        if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
+            raise ValueError(f"--learning-rate must be a finite number > 0, got {self.learning_rate}")
+        if not (math.isfinite(self.tau) and 0.0 < self.tau <= 1.0):
+            raise ValueError(f"--tau must lie in (0, 1] (1 = copy the online networks), got {self.tau}")
+        if not math.isfinite(self.init_log_alpha_std):
+            raise ValueError(f"--init-log-alpha-std must be a finite number, got {self.init_log_alpha_std}")
+        if self.action_samples < 2:
+            raise ValueError(f"--action-samples must be >= 2, got {self.action_samples}")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"--threads must be >= 1, got {self.threads}")
+        if self.safety_coeff is not None and not 0.0 <= self.safety_coeff <= 1.0:
+            raise ValueError(f"--safety-coeff must lie in [0, 1], got {self.safety_coeff}")
+        if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
+            raise ValueError(f"--device must be cpu or cuda, got {self.device!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+        if self.estep_critic not in TWINS:
+            raise ValueError(f"--estep-critic must be one of {', '.join(TWINS)}, got {self.estep_critic!r}")
+        return self
+
+    def randomization(self) -> dict[str, tuple[float, float]] | None:
+        """The training envs' per-reset randomization (``dr``: the task's dr_in, ``dr-ood``: dr_out)."""
+        which = self.algorithm.randomization
+        return None if which is None else getattr(envs.TASKS[self.task], which).as_randomization()
+
+    def record(self) -> dict:
+        """config.json's content: the fields, plus the derived training randomization (null if none)."""
+        return {**asdict(self), "randomization": self.randomization()}
+
+    def hyperparameters(self) -> Hyperparameters:
+        """The paper's hyperparameters with this run's knobs."""
+        knobs = ("hidden", "batch_size", "action_samples", "learning_rate", "tau", "init_log_alpha_std",
+                 "estep_critic", "precision")  # fmt: skip
+        return dataclasses.replace(PAPER, **{k: getattr(self, k) for k in knobs})
+
+    @classmethod
+    def load(cls, run_dir: Path) -> RunConfig:
+        path = Path(run_dir) / "config.json"
+        if not path.exists():
+            raise ValueError(f"{run_dir} is not a run directory (no config.json)")
+        try:
+            data = json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}: not valid JSON ({e})") from None
+        if not isinstance(data, dict):
+            raise ValueError(f"{path}: expected a JSON object, got {type(data).__name__}")
+        # Runs from before the option used twin 0 in the E-step: a resume continues them as they were.
+        data.setdefault("estep_critic", "first")
+        known = {f.name for f in fields(cls)}
+        try:
+            return cls(**{k: v for k, v in data.items() if k in known})
+        except TypeError as e:
+            raise ValueError(f"{path}: {e}") from None
+
+
+def check_stackable(configs: Sequence[RunConfig]) -> None:
+    """Raise ValueError unless ``configs`` are runs that differ only by seed (they can share a process)."""
+    if not configs:
+        raise ValueError("no run to train")
+    seeds = [c.seed for c in configs]
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"--seeds has duplicates: {seeds}")
+    first = dataclasses.replace(configs[0], seed=0)
+    for c in configs[1:]:
+        if dataclasses.replace(c, seed=0) != first:
+            diff = [f.name for f in fields(RunConfig) if f.name != "seed" and getattr(c, f.name) != getattr(first, f.name)]
+            raise ValueError(f"stacked runs must differ only by seed; seed {c.seed} differs in {', '.join(diff)}")
+    if configs[0].algorithm.adversary and len(configs) > 1:
+        raise ValueError(f"--algo {configs[0].algo} trains one seed per process (its adversary learner is not "
+                         "stacked); give one --seed")  # fmt: skip
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    """episodes per test environment, grid size, episode length cap, deterministic (mean) actions."""
+
+    episodes: int = 10
+    grid: int = envs.GRID_SIZE
+    max_steps: int = envs.EPISODE_STEPS
+    deterministic: bool = False
+    seed: int = 0
+
+    def validate(self) -> EvalSettings:
+        for name in ("episodes", "grid", "max_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if self.max_steps > envs.EPISODE_STEPS:
+            raise ValueError(f"--max-steps must be <= {envs.EPISODE_STEPS}, got {self.max_steps}")
+        return self

@@ -1,0 +1,100 @@
+"""A run directory nothing can corrupt: one writer at a time, new runs only in empty folders, and no
+leftovers of interrupted writes (docs/deep.md, "The run-directory contract").
+
+The lock is ``fcntl.flock`` on DIR/.lock: the kernel releases it when the holding process ends, however
+it ends (SIGKILL included), so a killed run never leaves a stale lock behind. The file holds the
+holder's pid and command for the message a second writer gets. Locks nest within one process (a sweep
+worker trains, then evaluates into the same run directory).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+
+LOCK_FILE = ".lock"
+TEMPORARY_MARK = ".tmp"  # deep.io.atomic_write_many's temporary files: ".<name>.<random>.tmp[.ext]"
+_held: dict[Path, list] = {}  # resolved directory -> [open file descriptor, nesting depth]
+
+
+class RunDirectoryBusy(ValueError):
+    """Another process is writing the directory (a ValueError: the CLI prints it as one line)."""
+
+
+def _acquire(directory: Path, what: str) -> None:
+    if directory in _held:
+        _held[directory][1] += 1
+        return
+    directory.mkdir(parents=True, exist_ok=True)
+    fd = os.open(directory / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
+        os.close(fd)
+        raise RunDirectoryBusy(f"{directory} is being written by {holder}; nothing was changed: wait for it to "
+                               "finish (or stop it), or write elsewhere") from None  # fmt: skip
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"pid {os.getpid()} ({what})\n".encode(), 0)
+    _held[directory] = [fd, 1]
+
+
+def _release(directory: Path) -> None:
+    entry = _held[directory]
+    entry[1] -= 1
+    if entry[1] == 0:
+        del _held[directory]
+        os.close(entry[0])  # closing the descriptor drops the flock
+
+
+@contextmanager
+def exclusive(directories: Sequence[Path], what: str) -> Iterator[None]:
+    """Hold the write lock of every directory (created if absent) for the block; ``what`` names the
+    holder in a refused writer's message (e.g. "ramu train"). All or nothing: if one directory is
+    busy, none is kept locked and RunDirectoryBusy names it."""
+    taken: list[Path] = []
+    try:
+        for directory in directories:
+            resolved = Path(directory).resolve()
+            _acquire(resolved, what)
+            taken.append(resolved)
+        yield
+    finally:
+        for directory in reversed(taken):
+            _release(directory)
+
+
+def holds_lock(directory: Path) -> bool:
+    """Whether this process holds ``directory``'s write lock."""
+    return Path(directory).resolve() in _held
+
+
+def require_new(directory: Path, flag: str = "--out") -> None:
+    """Refuse a directory that is a file, or that holds anything (but a lock file): a new run never
+    writes over files it did not make. The message says how to resume or where to write instead."""
+    directory = Path(directory)
+    if directory.exists() and not directory.is_dir():
+        raise ValueError(f"{flag} {directory} is a file, not a directory")
+    if not directory.exists():
+        return
+    held = sorted(p.name for p in directory.iterdir() if p.name != LOCK_FILE)
+    if held:
+        shown = ", ".join(held[:4]) + (", ..." if len(held) > 4 else "")
+        hint = (f"resume it with --resume {directory}" if (directory / "config.json").exists()
+                else "it is not a run directory")  # fmt: skip
+        raise ValueError(f"{flag} {directory} is not empty ({shown}): {hint}, or choose another {flag}")
+
+
+def remove_interrupted_writes(directory: Path) -> list[Path]:
+    """Delete the temporary files that killed atomic writes left in ``directory`` (call it holding the
+    lock, so no live writer's file goes); returns what was removed."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        return []
+    stale = [p for p in directory.iterdir() if p.name.startswith(".") and TEMPORARY_MARK in p.name and p.is_file()]
+    for path in stale:
+        path.unlink(missing_ok=True)
+    return stale
