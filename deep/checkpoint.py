@@ -25,6 +25,9 @@ def load_checkpoint(path: Path, mmap: bool = False) -> dict:
     """
     try:
         return torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
+    except (RuntimeError, EOFError) as e:  # a truncated or overwritten file
+        first_line = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise ValueError(f"{path}: cannot read it ({first_line}): the file is truncated or damaged") from None
     except pickle.UnpicklingError as e:
         first_line = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise ValueError(

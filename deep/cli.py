@@ -11,8 +11,16 @@ import dataclasses
 import sys
 from pathlib import Path
 
-from deep import curves, envs, report, sweep, video
-from deep.config import ALGOS, PRECISIONS, PROCESS_FIELDS, TWINS, EvalSettings, RunConfig, check_stackable
+from deep import curves, envs, report, rundir, sweep, video
+from deep.config import (
+    ALGOS,
+    PRECISION_CHOICES,
+    PROCESS_FIELDS,
+    TWINS,
+    EvalSettings,
+    RunConfig,
+    check_stackable,
+)
 from deep.io import ERROR_FILE
 from deep.process import keep_freed_memory
 
@@ -68,9 +76,10 @@ def _parser() -> argparse.ArgumentParser:
     small.add_argument("--compile", action="store_true", default=None,
                        help="torch.compile the update (~30-40 s once, then ~1.3x faster updates on CPU)")
     speed = train.add_argument_group("speed options that change the numbers (recorded in config.json)")
-    speed.add_argument("--precision", choices=PRECISIONS,
-                       help="compute dtype of the update's network passes: fp32 (default, reference) or bf16 "
-                       "(mixed precision: float32 weights, Adam, risk, temperature solve and losses)")
+    speed.add_argument("--precision", choices=PRECISION_CHOICES,
+                       help="compute dtype of the update's network passes: fp32 (default, reference), bf16 "
+                       "(mixed precision: float32 weights, Adam, risk, temperature solve and losses) or auto (bf16 "
+                       "where the hardware has bf16 units, else fp32; what ran is recorded in config.json)")
     speed.add_argument("--estep-critic", choices=TWINS,
                        help="E-step / CRPO / adversary values: pessimistic twins (default, reference) or twin 0 "
                        "only (first: half the E-step critic pass)")
@@ -148,6 +157,11 @@ def _train_config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> 
             if not run_dirs:
                 parser.error(f"--resume: {args.resume} has no checkpoint.pt (nor seed*/checkpoint.pt) to resume from")
         changes = {k: v for k, v in given.items() if k in (*PROCESS_FIELDS, "steps")}
+        for d in run_dirs if args.steps is not None else ():
+            step = sweep.checkpoint_step(d)
+            if args.steps <= step:
+                raise ValueError(f"--steps {args.steps}: {d}'s checkpoint is at step {step}; a resume can only extend a "
+                             f"run (--steps > {step})")  # fmt: skip
         return [dataclasses.replace(RunConfig.load(d), **changes) for d in run_dirs], run_dirs, True
     if args.task is None or args.out is None:
         parser.error("train needs TASK and --out DIR (or --resume DIR)")
@@ -155,8 +169,7 @@ def _train_config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> 
         parser.error("give --seed or --seeds, not both")
     run_dirs = [args.out] if args.seeds is None else [member_dir(args.out, s) for s in args.seeds]
     for d in run_dirs:
-        if (d / "checkpoint.pt").exists():
-            parser.error(f"--out: {d} already holds a run; use --resume {args.out} or another folder")
+        rundir.require_new(d)
     seed = given.pop("seed", RunConfig.seed)
     seeds = args.seeds if args.seeds is not None else [seed]
     return [RunConfig(**given, seed=s) for s in seeds], run_dirs, False

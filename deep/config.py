@@ -49,6 +49,9 @@ ALGORITHMS = {
 }
 ALGOS = tuple(ALGORITHMS)
 PRECISIONS = ("fp32", "bf16")  # compute dtype of the update's network passes (deep/update.py)
+# What a run may ask for: "auto" is bf16 where it is native, else fp32 (deep/hardware.py), resolved when
+# the run starts and recorded in its config.json.
+PRECISION_CHOICES = (*PRECISIONS, "auto")
 TWINS = ("pessimistic", "first")  # how the E-step combines the critic twins (deep/networks.py)
 
 
@@ -139,12 +142,6 @@ class RunConfig:
                 ramu_ref.parse_distortion(getattr(self, name))
             except ValueError as e:
                 raise ValueError(f"--{name.replace('_', '-')}: {e}") from None
-        for flags, uses in ((("risk_reward", "risk_cost"), "risk"), (("eps", "samples"), "perturbed")):
-            given = [f for f in flags if getattr(self, f) != getattr(RunConfig, f)]
-            if given and not getattr(self.algorithm, uses):
-                users = " or ".join(a for a, spec in ALGORITHMS.items() if getattr(spec, uses))
-                names = "/".join(f"--{f.replace('_', '-')}" for f in flags)
-                raise ValueError(f"{names} apply to --algo {users} only, not {self.algo}")
         if not 0.0 <= self.eps < 0.5:
             raise ValueError(f"--eps must lie in [0, 0.5) (factors 1 +- 2 eps stay positive), got {self.eps}")
         for name in ("samples", "steps", "block", "checkpoint_every", "buffer_size", "hidden", "batch_size",
@@ -173,10 +170,16 @@ class RunConfig:
             raise ValueError(f"--safety-coeff must lie in [0, 1], got {self.safety_coeff}")
         if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
             raise ValueError(f"--device must be cpu or cuda, got {self.device!r}")
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+        if self.precision not in PRECISION_CHOICES:
+            raise ValueError(f"--precision must be one of {', '.join(PRECISION_CHOICES)}, got {self.precision!r}")
         if self.estep_critic not in TWINS:
             raise ValueError(f"--estep-critic must be one of {', '.join(TWINS)}, got {self.estep_critic!r}")
+        for flags, uses in ((("risk_reward", "risk_cost"), "risk"), (("eps", "samples"), "perturbed")):
+            given = [f for f in flags if getattr(self, f) != getattr(RunConfig, f)]
+            if given and not getattr(self.algorithm, uses):
+                users = " or ".join(a for a, spec in ALGORITHMS.items() if getattr(spec, uses))
+                names = "/".join(f"--{f.replace('_', '-')}" for f in flags)
+                raise ValueError(f"{names} apply to --algo {users} only, not {self.algo}")
         return self
 
     def randomization(self) -> dict[str, tuple[float, float]] | None:

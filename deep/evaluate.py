@@ -10,11 +10,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import torch
 from tqdm import tqdm
 
-from deep import envs
+from deep import envs, rundir
 from deep.actor import Actor, single_threaded
+from deep.checkpoint import load_checkpoint
 from deep.config import EvalSettings, RunConfig
 from deep.io import atomic_csv
 from deep.networks import GaussianPolicy
@@ -38,7 +38,7 @@ def load_actor(run_dir: Path) -> tuple[RunConfig, Actor, int]:
     path = Path(run_dir) / "policy.pt"
     if not path.exists():
         raise ValueError(f"{run_dir} has no policy.pt yet (the run has not reached a checkpoint)")
-    state = torch.load(path, map_location="cpu", weights_only=True)
+    state = load_checkpoint(path)
     env = envs.make(config.task)
     policy = GaussianPolicy(env.observation_space.shape[0], env.action_space.shape[0], config.hidden)
     policy.load_state_dict(state["policy"])
@@ -61,10 +61,19 @@ def run_episode(env, actor: Actor, seed: int, max_steps: int, deterministic: boo
 
 
 def evaluate(run_dir: Path, settings: EvalSettings, out_dir: Path | None = None, progress: bool = True) -> Path:
-    """Evaluate the run's policy over the test grid; returns the CSV path (figure beside it)."""
+    """Evaluate the run's policy over the test grid; returns the CSV path (figure beside it). Holds the
+    write lock of the run directory (or of ``out_dir`` if that lies elsewhere) meanwhile."""
     settings.validate()
     run_dir = Path(run_dir)
     out_dir = Path(out_dir) if out_dir is not None else run_dir / "eval"
+    if not (run_dir / "config.json").exists():
+        raise ValueError(f"{run_dir} is not a run directory (no config.json)")
+    inside = out_dir.resolve().is_relative_to(run_dir.resolve())
+    with rundir.exclusive([run_dir if inside else out_dir], "ramu evaluate"):
+        return _evaluate(run_dir, settings, out_dir, progress)
+
+
+def _evaluate(run_dir: Path, settings: EvalSettings, out_dir: Path, progress: bool) -> Path:
     config, actor, step = load_actor(run_dir)
     test = envs.TASKS[config.task].test
     values = test_values(config.task, settings.grid)

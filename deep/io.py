@@ -4,8 +4,10 @@ the torch files are deep/checkpoint.py)."""
 from __future__ import annotations
 
 import csv
+import errno
 import json
 import os
+import shutil
 import tempfile
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -16,6 +18,17 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+class NoSpaceLeft(ValueError):
+    """A write failed because the file system is full (a ValueError: the CLI prints it as one line)."""
+
+
+NEARLY_FULL = 64 * 2**20  # bytes: below this, a failed write is taken to be the full disk's doing
+
+
+def free_bytes(path: Path) -> int:
+    return shutil.disk_usage(path).free
 
 
 def atomic_write_many(items: Sequence[tuple[Path, Callable[[Path], None]]], suffix: str = ".tmp") -> None:
@@ -37,9 +50,16 @@ def atomic_write_many(items: Sequence[tuple[Path, Callable[[Path], None]]], suff
             os.chmod(tmp, 0o666 & ~_umask())  # mkstemp's 0600 -> what open() would have given
         for tmp, path in written:
             os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         for tmp, _ in written:
             Path(tmp).unlink(missing_ok=True)
+        # torch.save reports a full disk as "enforce fail ... unexpected pos", never as ENOSPC.
+        full = getattr(e, "errno", None) == errno.ENOSPC or (
+            isinstance(e, (OSError, RuntimeError)) and written and free_bytes(written[-1][1].parent) < NEARLY_FULL)
+        if full:
+            path = written[-1][1]
+            raise NoSpaceLeft(f"no space left on device writing {path}; the previous {path.name} is kept: free "
+                              "some space, then resume") from None  # fmt: skip
         raise
 
 

@@ -40,7 +40,7 @@ import numpy as np
 
 from deep import envs
 from deep.curves import budget_for, read_training
-from deep.io import atomic_csv, atomic_text, atomic_write
+from deep.io import ERROR_FILE, atomic_csv, atomic_text, atomic_write
 from deep.plots import label_steps_axis, mean_and_half_se
 from deep.study import RunSpec, variant_label
 from deep.sweep import DONE_FILE, read_json
@@ -377,6 +377,25 @@ def load_results(sweep_dirs: Sequence[Path]) -> list[RunResult]:
     return results
 
 
+def missing_runs(sweep_dirs: Sequence[Path]) -> list[str]:
+    """One line per run that a sweep's study.json names but that has not finished: failed (with the
+    last line of its error) or unfinished (interrupted, or not started)."""
+    lines = []
+    for sweep_dir in sweep_dirs:
+        study = read_json(Path(sweep_dir) / "study.json") or {}
+        for run_id in study.get("runs", []):
+            run_dir = Path(sweep_dir) / "runs" / run_id
+            if (run_dir / DONE_FILE).exists():
+                continue
+            error = read_json(run_dir / ERROR_FILE)
+            if error is not None:
+                last = str(error.get("error", "")).strip().splitlines() or ["?"]
+                lines.append(f"{run_id}: failed ({last[-1]}; see {run_dir / ERROR_FILE})")
+            else:
+                lines.append(f"{run_id}: unfinished ({'interrupted' if run_dir.exists() else 'not started'})")
+    return lines
+
+
 def copy_small_files(sweep_dirs: Sequence[Path], out: Path) -> None:
     """Copy those RUN_FILES that exist of every finished run to out/runs/<run_id>/, and the first
     directory's study.json to out."""
@@ -406,7 +425,8 @@ def report(sweep_dirs: Sequence[Path], out: Path | None = None, with_runs: bool 
     atomic_text(summary_markdown(rows), out / "summary.md")
     atomic_csv(out / "summary.csv", SUMMARY_FIELDS, summary_csv_rows(rows))
     written, skipped = draw_figures(group_variants(results), out)
-    return {"out": out, "runs": len(results), "summary": rows, "figures": written, "skipped": skipped}
+    return {"out": out, "runs": len(results), "summary": rows, "figures": written, "skipped": skipped,
+            "missing": missing_runs(sweep_dirs)}  # fmt: skip
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -417,6 +437,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--with-runs", action="store_true",
                         help="also copy the finished runs' small files (no checkpoints or policies) into "
                              "OUT and report from that copy, so OUT is a sweep directory itself")  # fmt: skip
+    parser.add_argument("--allow-missing", action="store_true",
+                        help="exit 0 although some runs of the study failed or are unfinished (they are listed)")
 
 
 def run_command(args: argparse.Namespace) -> int:
@@ -427,6 +449,12 @@ def run_command(args: argparse.Namespace) -> int:
           + ", ".join(result["figures"] or ["no figure"]))  # fmt: skip
     for line in result["skipped"]:
         print(f"skipped {line}")
+    for line in result["missing"]:
+        print(f"not in the summary: {line}", file=sys.stderr)
+    if result["missing"] and not args.allow_missing:
+        print(f"ramu report: the summary is incomplete ({len(result['missing'])} run(s) missing); --allow-missing "
+              "accepts that", file=sys.stderr)  # fmt: skip
+        return 1
     return 0
 
 

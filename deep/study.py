@@ -203,23 +203,67 @@ def validate_study(study: Study) -> Study:
     return study
 
 
+# The TOML types each annotation of RunConfig / EvalSettings / Resources accepts (bool is not an int here).
+ACCEPTED = {"int": (int,), "float": (int, float), "bool": (bool,), "str": (str,), "float | None": (int, float),
+            "int | None": (int,)}  # fmt: skip
+
+
+def _is(value: Any, types: tuple[type, ...]) -> bool:
+    return isinstance(value, types) and not (isinstance(value, bool) and bool not in types)
+
+
+def check_types(section: str, values: Mapping[str, Any], cls) -> None:
+    """Raise ValueError naming the first value of ``section`` whose TOML type ``cls``'s field does not take."""
+    annotations = {f.name: f.type for f in dataclasses.fields(cls)}
+    for key, value in values.items():
+        types = ACCEPTED.get(annotations.get(key, ""), ())
+        if types and not _is(value, types):
+            raise ValueError(f"study: {section} {key} must be of type {annotations[key]}, got {value!r}")
+
+
+def _list_of(key: str, value: Any, types: tuple[type, ...], what: str) -> tuple:
+    if not isinstance(value, list) or not all(_is(v, types) for v in value):
+        raise ValueError(f"study: {key} must be a list of {what}, got {value!r}")
+    return tuple(value)
+
+
 def parse_study(data: Mapping[str, Any], name: str = "study") -> Study:
-    """A Study from the dict of a parsed TOML file (``seeds`` may be a count n, meaning 0..n-1)."""
+    """A Study from the dict of a parsed TOML file (``seeds`` may be a count n, meaning 0..n-1). Every
+    value's type is checked: nothing is truncated or coerced silently."""
     _check_keys("the top level", data, STUDY_KEYS)
     seeds = data.get("seeds", 1)
-    seeds = tuple(range(seeds)) if isinstance(seeds, int) else tuple(int(s) for s in seeds)
+    if _is(seeds, (int,)):
+        seeds = tuple(range(seeds))
+    elif isinstance(seeds, list) and all(_is(s, (int,)) for s in seeds):
+        seeds = tuple(seeds)
+    else:
+        raise ValueError(f"study: seeds must be a count (an integer) or a list of integer seeds, got {seeds!r}")
+    if not _is(data.get("steps", 1), (int,)):
+        raise ValueError(f"study: steps must be an integer, got {data['steps']!r}")
+    tasks = _list_of("tasks", data.get("tasks", []), (str,), "task names")
+    algos = _list_of("algos", data.get("algos", []), (str,), "algorithm names")
+    axes = data.get("axes", {})
+    for axis, values in axes.items():
+        if not isinstance(values, list):
+            raise ValueError(f"study: axis {axis} must be a list of values, got {values!r}")
+        for value in values:
+            check_types("[axes]", {axis: value}, RunConfig)
     sweep = dict(data.get("sweep", {}))
     _check_keys("[sweep]", sweep, ("keep_checkpoints",))
     resources_ = dict(data.get("resources", {}))
     _check_keys("[resources]", resources_, [f.name for f in dataclasses.fields(Resources)])
+    for section, values, cls in (("[train]", data.get("train", {}), RunConfig),
+                                 ("[evaluate]", data.get("evaluate", {}), EvalSettings),
+                                 ("[resources]", resources_, Resources)):  # fmt: skip
+        check_types(section, values, cls)
     study = Study(
         name=str(data.get("name", name)),
         description=str(data.get("description", "")).strip(),
-        tasks=tuple(data.get("tasks", ())),
-        algos=tuple(data.get("algos", ())),
+        tasks=tasks,
+        algos=algos,
         seeds=seeds,
-        steps=int(data.get("steps", 1_000_000)),
-        axes={k: tuple(v) for k, v in data.get("axes", {}).items()},
+        steps=data.get("steps", 1_000_000),
+        axes={k: tuple(v) for k, v in axes.items()},
         train=dict(data.get("train", {})),
         evaluate=dict(data.get("evaluate", {})),
         resources=Resources(**resources_),

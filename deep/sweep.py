@@ -46,6 +46,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from deep import rundir
 from deep.config import EvalSettings, RunConfig
 from deep.io import ERROR_FILE, atomic_text, write_error
 from deep.process import keep_freed_memory
@@ -177,7 +178,7 @@ def train_and_evaluate(specs: Sequence[RunSpec], run_dirs: Sequence[Path], resum
 
     configs = [RunConfig(**spec.train, device=device).validate() for spec in specs]
     settings = [EvalSettings(**spec.evaluate).validate() for spec in specs]
-    run = train(configs, run_dirs, resume=resume, progress=False)
+    run = train(configs, run_dirs, resume=resume, progress=False, overwrite=True)  # the sweep's own run dirs
     errors = {specs[k].run_id: message for k, message in run.failures.items()}
     for spec, run_dir, setting in zip(specs, run_dirs, settings):
         if spec.run_id not in errors:
@@ -421,8 +422,26 @@ def sweep(study: Study, out: Path, backend: str = "local", workers: int | None =
     specs = select(study.runs(), only)
     if not specs:
         raise ValueError(f"no run of study {study.name!r} matches --only {' '.join(only)}")
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_text(json.dumps(study_record(study), indent=2) + "\n", out / "study.json")
+    with rundir.exclusive([out], "ramu sweep"):
+        return _sweep(study, out, specs, backend, workers, ray_address, runner, progress)
+
+
+def changed_study_keys(old: dict, new: dict) -> list[str]:
+    """The top-level keys of two study records (study.json) whose values differ; where the runs execute
+    (resources) may change."""
+    return sorted(k for k in (set(old) | set(new)) - {"resources"} if old.get(k) != new.get(k))
+
+
+def _sweep(study: Study, out: Path, specs: Sequence[RunSpec], backend: str, workers: int | None,
+           ray_address: str | None, runner: Runner, progress: bool) -> list[Outcome]:  # fmt: skip
+    """sweep()'s work, holding the sweep directory's lock."""
+    record = json.loads(json.dumps(study_record(study)))  # as study.json holds it (lists, not tuples)
+    old = read_json(out / "study.json")
+    changed = changed_study_keys(old, record) if old is not None else []
+    if changed:
+        raise ValueError(f"{out} holds a sweep of another version of this study (changed: {', '.join(changed)}); "
+                         "nothing was changed: sweep into another --out, or put the study back as it was")  # fmt: skip
+    atomic_text(json.dumps(record, indent=2) + "\n", out / "study.json")
     bar = Progress(len(specs), out, progress)
     todo = []
     for spec in specs:

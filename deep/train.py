@@ -24,12 +24,14 @@ events: deep/board.py).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import random
+import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict
+from dataclasses import asdict, fields
 from pathlib import Path
 
 import gymnasium as gym
@@ -37,10 +39,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from deep import adversary, board, crpo, curves, envs
+from deep import adversary, board, crpo, curves, envs, hardware, rundir
 from deep.actor import Actor, Collector
 from deep.checkpoint import atomic_torch_save_all, load_checkpoint
-from deep.config import Hyperparameters, RunConfig, check_stackable
+from deep.config import PROCESS_FIELDS, Hyperparameters, RunConfig, check_stackable
 from deep.io import ERROR_FILE, CsvLog, atomic_text, write_error
 from deep.learner import Learner
 from deep.normalizer import RunningMeanStd
@@ -275,10 +277,48 @@ def make_training_env(config: RunConfig) -> gym.Env:
     return envs.make(config.task, safety_coeff=config.safety_coeff, randomization=randomization, cache_size=1)
 
 
+def check_checkpoint(config: RunConfig, run_dir: Path, state: dict) -> None:
+    """Refuse, before anything is written, a checkpoint that is not this run's: its config must equal
+    config.json's (but for the process fields and the length), its step must not exceed the run's
+    length, and the CSV logs must hold at least the bytes it recorded."""
+    saved = {"estep_critic": "first", **state.get("config", {})}  # as RunConfig.load reads old runs
+    path = Path(run_dir) / "checkpoint.pt"
+    for f in fields(RunConfig):
+        if f.name in (*PROCESS_FIELDS, "steps"):
+            continue
+        theirs, ours = saved.get(f.name, None if f.default is dataclasses.MISSING else f.default), getattr(config, f.name)
+        if theirs != ours:
+            raise ValueError(f"{path} belongs to another run: its {f.name} is {theirs!r}, config.json's is {ours!r}; "
+                             "nothing was changed")  # fmt: skip
+    step = int(state["collector"]["step"])
+    if config.steps < step:
+        raise ValueError(f"--steps {config.steps} is below the checkpoint's step {step} ({path}): a resume can only "
+                         "extend a run; nothing was changed")  # fmt: skip
+    for name, size in state["log_sizes"].items():
+        log = Path(run_dir) / f"{name}.csv"
+        actual = log.stat().st_size if log.exists() else 0
+        if actual < size:
+            raise ValueError(f"{log} holds {actual} bytes, fewer than the {size} its checkpoint recorded: it is not "
+                             "that checkpoint's log; nothing was changed")  # fmt: skip
+
+
+def config_record(config: RunConfig, run_dir: Path, seeds: Sequence[int], resumed_from: int | None) -> dict:
+    """config.json: the RunConfig, the stack, the machine, the code's commit and, for every resume, when,
+    from which step, to which length, by which commit."""
+    previous = json.loads((Path(run_dir) / "config.json").read_text()) if resumed_from is not None else {}
+    history = list(previous.get("resume_history", []))
+    if resumed_from is not None:
+        history.append({"time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "from_step": resumed_from,
+                        "previous_steps": previous.get("steps"), "steps": config.steps, "commit": rundir.source_commit(),
+                        "hardware": hardware.describe(config.device)})  # fmt: skip
+    return {**config.record(), "stacked_seeds": list(seeds), "commit": previous.get("commit", rundir.source_commit()),
+            "hardware": previous.get("hardware", hardware.describe(config.device)), "resume_history": history}  # fmt: skip
+
+
 def train(
     config: RunConfig | Sequence[RunConfig], run_dir: Path | Sequence[Path], resume: bool = False,
     on_block: Callable[[int], None] | None = None, progress: bool = True,
-    env: gym.Env | Sequence[gym.Env] | None = None,
+    env: gym.Env | Sequence[gym.Env] | None = None, overwrite: bool = False,
 ) -> Run:  # fmt: skip
     """Train (or, with ``resume``, continue from each run_dir/checkpoint.pt) until ``config.steps``.
 
@@ -288,6 +328,12 @@ def train(
     in the returned Run's ``failures``); the others go on. ``on_block(step)`` is called after every
     block (and after its checkpoint, if one was due). ``env`` replaces ``envs.make(config.task)``
     (one env per run; tests use small fake environments).
+
+    The run directories follow deep/rundir.py's contract: each is locked for the whole call (a second
+    writer is refused), a new run needs an empty directory (``overwrite``: a sweep restarting its own
+    run that died before its first checkpoint), and a resume first checks each checkpoint against
+    config.json (``check_checkpoint``). ``precision="auto"`` becomes bf16 where it is native, else
+    fp32 (a resume keeps what the checkpoint ran with).
     """
     configs = [config] if isinstance(config, RunConfig) else list(config)
     run_dirs = [Path(run_dir)] if isinstance(run_dir, (str, Path)) else [Path(d) for d in run_dir]
@@ -295,12 +341,34 @@ def train(
         raise ValueError(f"need one run directory per run, got {len(run_dirs)} for {len(configs)} runs")
     for c in configs:
         c.validate()
+    if not resume and not overwrite:
+        for d in run_dirs:
+            rundir.require_new(d, "run directory")
+    with rundir.exclusive(run_dirs, "ramu train"):
+        for d in run_dirs:
+            rundir.remove_interrupted_writes(d)
+        states = [load_checkpoint(d / "checkpoint.pt") for d in run_dirs] if resume else None
+        if states is not None:
+            configs = [c if c.precision != "auto" else dataclasses.replace(c, precision=s["config"]["precision"])
+                       for c, s in zip(configs, states)]  # fmt: skip
+            for c, d, s in zip(configs, run_dirs, states):
+                check_checkpoint(c, d, s)
+        configs = [dataclasses.replace(c, precision=hardware.resolve_precision(c.precision, c.device)) for c in configs]
+        warning = hardware.bf16_warning(configs[0].precision, configs[0].device)
+        if warning:
+            print(f"ramu: warning: {warning}", file=sys.stderr)
+        return _train(configs, run_dirs, states, on_block, progress, env)
+
+
+def _train(configs: list[RunConfig], run_dirs: list[Path], states: list[dict] | None, on_block, progress: bool,
+           env) -> Run:  # fmt: skip
+    """train()'s loop, inside the directories' locks; ``states``: the checkpoints to resume from."""
     run = Run(configs, env)
+    resume = states is not None
     logs = [{"episodes": d / "episodes.csv", "blocks": d / "blocks.csv"} for d in run_dirs]
     for d in run_dirs:
         d.mkdir(parents=True, exist_ok=True)
     if resume:
-        states = [load_checkpoint(d / "checkpoint.pt") for d in run_dirs]
         run.load_state_dicts(states)
         for paths, state in zip(logs, states):
             for name, path in paths.items():
@@ -311,7 +379,8 @@ def train(
     seeds = [c.seed for c in configs]
     for c, d in zip(configs, run_dirs):
         (d / ERROR_FILE).unlink(missing_ok=True)
-        atomic_text(json.dumps({**c.record(), "stacked_seeds": seeds}, indent=2) + "\n", d / "config.json")
+        resumed_from = int(states[0]["collector"]["step"]) if resume else None
+        atomic_text(json.dumps(config_record(c, d, seeds, resumed_from), indent=2) + "\n", d / "config.json")
     fields_ = (*BLOCK_FIELDS[:-1], *run.extension.block_fields, BLOCK_FIELDS[-1])
     episode_logs = [CsvLog(paths["episodes"], EPISODE_FIELDS) for paths in logs]
     block_logs = [CsvLog(paths["blocks"], fields_) for paths in logs]

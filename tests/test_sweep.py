@@ -100,16 +100,16 @@ def test_failures_are_reported_killed_runs_resume_and_finished_runs_are_skipped(
     assert (runs["adv"] / "result.txt").read_text() == "resumed" and not (runs["adv"] / ERROR_FILE).exists()
     assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == sorted(r.run_id for r in study.runs())
 
-    third = sweep(parse_study({**FAKE, "algos": ["safe", "ramu", "adv"]}), tmp_path, workers=0, runner=EachRun(never_called),
-                  progress=False)  # fmt: skip
+    finished = [r.run_id for r in study.runs() if r.algo != "dr"]
+    third = sweep(study, tmp_path, workers=0, runner=EachRun(never_called), only=finished, progress=False)
     assert [o.status for o in third] == ["skipped"] * 3
 
 
 def test_changed_settings_are_refused_not_mixed(tmp_path):
     sweep(parse_study(FAKE | {"algos": ["safe"]}), tmp_path, workers=0, runner=EachRun(fake_runner), progress=False)
     changed = parse_study(FAKE | {"algos": ["safe"], "steps": 20})
-    (outcome,) = sweep(changed, tmp_path, workers=0, runner=EachRun(never_called), progress=False)
-    assert outcome.status == "failed" and "train.steps: 10 -> 20" in outcome.error
+    with pytest.raises(ValueError, match=r"another version of this study \(changed: steps\)"):
+        sweep(changed, tmp_path, workers=0, runner=EachRun(never_called), progress=False)
 
 
 def test_cli_exit_code_and_failure_summary(tmp_path, capsys):
@@ -141,7 +141,7 @@ def test_real_run_killed_after_its_checkpoint_resumes_without_duplicates(tmp_pat
         def stop(step):
             raise Killed(step)
 
-        train(train_config(spec), run_dir, resume=resume, on_block=stop, progress=False)
+        train(train_config(spec), run_dir, resume=resume, on_block=stop, progress=False, overwrite=True)
 
     (outcome,) = execute_group([spec], [run_dir], EachRun(killed_after_checkpoint))
     assert outcome.status == "failed" and "Killed: 1000" in outcome.error

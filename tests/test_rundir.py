@@ -1,0 +1,266 @@
+"""The run-directory contract: one writer at a time, no silent overwrite, checkpoints that match their
+run, a strict resume contract, and one clear line for every fault (docs/deep.md)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from deep import io, rundir
+from deep.cli import main
+from deep.config import RunConfig
+from deep.study import parse_study, tomllib
+
+TINY = ["--steps", "200", "--episode-steps", "50", "--initial-steps", "100", "--block", "50", "--checkpoint-every",
+        "50", "--buffer-size", "200", "--hidden", "8", "--batch-size", "8", "--action-samples", "2", "--threads", "1",
+        "--no-progress"]  # fmt: skip
+
+
+def files(directory: Path) -> dict[str, bytes]:
+    """Every file under ``directory`` (but the lock) and its bytes."""
+    return {str(p.relative_to(directory)): p.read_bytes() for p in sorted(directory.rglob("*"))
+            if p.is_file() and p.name != rundir.LOCK_FILE}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def finished_runs(tmp_path_factory) -> dict[str, Path]:
+    """A tiny finished safe run and ramu run (200 steps, checkpoints every 50), made once."""
+    base = tmp_path_factory.mktemp("runs")
+    for algo in ("safe", "ramu"):
+        assert main(["train", "cartpole_swingup", "--algo", algo, *TINY, "--out", str(base / algo)]) == 0
+    return {algo: base / algo for algo in ("safe", "ramu")}
+
+
+@pytest.fixture
+def run(finished_runs, tmp_path) -> Path:
+    """A private copy of the tiny safe run."""
+    shutil.copytree(finished_runs["safe"], tmp_path / "run")
+    return tmp_path / "run"
+
+
+def refused(argv: list[str], capsys) -> str:
+    """Run the CLI, expect the one-line refusal (exit 2), return stderr."""
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and "Traceback" not in err, err
+    assert len(err.strip().splitlines()) == 1, err
+    return err
+
+
+def test_every_finished_run_ends_with_a_checkpoint_at_its_last_step(run):
+    state = torch.load(run / "checkpoint.pt", weights_only=True, mmap=True)
+    assert state["collector"]["step"] == 200 == torch.load(run / "policy.pt", weights_only=True)["step"]
+
+
+def hold_lock(directory: Path) -> subprocess.Popen:
+    """Another process holding the write lock of ``directory`` until killed."""
+    code = ("import sys, time\nfrom deep import rundir\nwith rundir.exclusive([sys.argv[1]], 'test holder'):\n"
+            "    print('locked', flush=True)\n    time.sleep(300)\n")  # fmt: skip
+    holder = subprocess.Popen([sys.executable, "-c", code, str(directory)], stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "locked"
+    return holder
+
+
+def test_a_second_writer_is_refused_naming_the_holder_and_touches_nothing(run, tmp_path, capsys):
+    holder = hold_lock(run)
+    try:
+        before = files(run)
+        err = refused(["train", "--resume", str(run), "--no-progress"], capsys)
+        assert f"pid {holder.pid} (test holder)" in err
+        refused(["evaluate", str(run), "--episodes", "1", "--grid", "2", "--max-steps", "5", "--no-progress"], capsys)
+        assert files(run) == before
+    finally:
+        holder.kill()
+        holder.wait()
+    with rundir.exclusive([run], "test"):  # the kernel dropped the killed holder's lock: no stale lock
+        assert rundir.holds_lock(run)
+
+
+def test_two_concurrent_trains_into_one_directory_leave_the_first_intact(tmp_path):
+    out = tmp_path / "d"
+    argv = [sys.executable, "-m", "deep.cli", "train", "cartpole_swingup", "--algo", "safe", *TINY, "--out", str(out)]
+    first = subprocess.Popen([*argv, "--seed", "0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not (out / rundir.LOCK_FILE).exists() and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    second = subprocess.run([*argv, "--seed", "1"], capture_output=True, text=True, timeout=300)
+    assert first.wait(timeout=300) == 0
+    assert second.returncode == 2 and "Traceback" not in second.stderr, second.stderr
+    assert "is being written by" in second.stderr or "is not empty" in second.stderr
+    assert RunConfig.load(out).seed == 0
+    assert torch.load(out / "checkpoint.pt", weights_only=True, mmap=True)["config"]["seed"] == 0
+    rows = list(csv.DictReader((out / "blocks.csv").read_text().splitlines()))
+    assert [int(r["step"]) for r in rows] == [100, 150, 200]
+
+
+@pytest.mark.parametrize("what", ["finished run without checkpoint", "user files", "a file"])
+def test_out_refuses_anything_but_a_new_or_empty_folder(run, tmp_path, capsys, what):
+    target = tmp_path / "target"
+    if what == "finished run without checkpoint":
+        shutil.copytree(run, target)
+        (target / "checkpoint.pt").unlink()
+    elif what == "user files":
+        target.mkdir()
+        (target / "episodes.csv").write_text("my own data\n")
+    else:
+        target.write_text("not a folder")
+    before = target.read_bytes() if target.is_file() else files(target)
+    err = refused(["train", "cartpole_swingup", *TINY, "--out", str(target)], capsys)
+    assert ("is a file" if what == "a file" else "is not empty") in err
+    if what == "finished run without checkpoint":
+        assert f"--resume {target}" in err
+    assert (target.read_bytes() if target.is_file() else files(target)) == before
+
+
+def test_a_checkpoint_of_another_run_is_refused_before_anything_is_written(finished_runs, run, capsys):
+    shutil.copy(finished_runs["ramu"] / "checkpoint.pt", run / "checkpoint.pt")
+    before = files(run)
+    err = refused(["train", "--resume", str(run), "--steps", "300", "--no-progress"], capsys)
+    assert "belongs to another run" in err and "algo" in err
+    assert files(run) == before
+
+
+def test_resume_steps_at_or_below_the_checkpoint_is_refused(run, capsys):
+    before = files(run)
+    for steps in ("100", "200"):
+        err = refused(["train", "--resume", str(run), "--steps", steps, "--no-progress"], capsys)
+        assert "step 200" in err and "extend" in err
+    assert files(run) == before
+
+
+def test_extending_a_run_is_recorded_in_its_resume_history(run):
+    assert main(["train", "--resume", str(run), "--steps", "250", "--no-progress"]) == 0
+    record = json.loads((run / "config.json").read_text())
+    assert record["steps"] == 250
+    (entry,) = record["resume_history"]
+    assert entry["from_step"] == 200 and entry["steps"] == 250 and entry["previous_steps"] == 200
+    assert {"time", "commit"} <= set(entry)
+    assert torch.load(run / "checkpoint.pt", weights_only=True, mmap=True)["collector"]["step"] == 250
+
+
+def test_temporary_files_of_killed_writes_are_removed_on_the_next_start(run):
+    stale = [run / ".checkpoint.pt.abc123.tmp", run / ".policy.pt.x9.tmp"]
+    for path in stale:
+        path.write_bytes(b"\0" * 100)
+    assert main(["train", "--resume", str(run), "--steps", "250", "--no-progress"]) == 0
+    assert not any(p.exists() for p in stale)
+
+
+def test_damaged_files_give_one_line(run, capsys):
+    checkpoint = run / "checkpoint.pt"
+    checkpoint.write_bytes(checkpoint.read_bytes()[:1000])
+    assert "truncated or damaged" in refused(["train", "--resume", str(run), "--no-progress"], capsys)
+    (run / "config.json").write_text("{not json")
+    err = refused(["train", "--resume", str(run), "--no-progress"], capsys)
+    assert str(run / "config.json") in err and "not valid JSON" in err
+
+
+def test_a_pickled_object_as_policy_is_refused_in_one_line(run, capsys):
+    torch.save({"policy": Path("x")}, run / "policy.pt")
+    err = refused(["evaluate", str(run), "--episodes", "1", "--grid", "2", "--max-steps", "5", "--no-progress"],
+                  capsys)  # fmt: skip
+    assert "refusing to load" in err
+
+
+def test_disk_full_says_so_and_keeps_the_last_good_checkpoint(run, monkeypatch, capsys):
+    good = (run / "checkpoint.pt").read_bytes()
+
+    def full_disk(obj, f, *args, **kwargs):  # what torch.save raises when the device fills up
+        raise RuntimeError("[enforce fail at inline_container.cc:664] . unexpected pos 123 vs 456")
+
+    monkeypatch.setattr(torch, "save", full_disk)
+    monkeypatch.setattr(io, "free_bytes", lambda path: 0)
+    err = refused(["train", "--resume", str(run), "--steps", "300", "--no-progress"], capsys)
+    assert "no space left on device" in err and str(run) in err
+    assert (run / "checkpoint.pt").read_bytes() == good
+    assert not [p for p in run.iterdir() if rundir.TEMPORARY_MARK in p.name]
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ('tasks = ["cartpole_swingup"]\nalgos = ["safe"]\nseeds = 2.5\n', "seeds must be"),
+        ('tasks = ["cartpole_swingup"]\nalgos = ["safe"]\nsteps = 600.7\n', "steps must be an integer"),
+        ('tasks = ["cartpole_swingup"]\nalgos = ["safe"]\n[axes]\ntau = 0.02\n', "axis tau must be a list"),
+        ('tasks = "cartpole_swingup"\nalgos = ["safe"]\n', "tasks must be a list"),
+        ('tasks = ["cartpole_swingup"]\nalgos = ["safe"]\n[train]\nhidden = "wide"\n', "[train] hidden"),
+    ],
+)
+def test_study_values_are_type_checked(text, message):
+    with pytest.raises(ValueError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        parse_study(tomllib.loads(text))
+
+
+def test_the_python_api_validates_what_the_cli_validates():
+    with pytest.raises(ValueError, match="--risk-reward/--risk-cost apply to --algo ramu only, not safe"):
+        RunConfig("cartpole_swingup", algo="safe", risk_cost="cvar:0.5").validate()
+    with pytest.raises(ValueError, match="--eps/--samples apply to --algo ramu or ramu-expectation only"):
+        RunConfig("cartpole_swingup", algo="mpo", samples=3).validate()
+
+
+def comparable_files(out: Path) -> dict[str, object]:
+    """A sweep directory's deterministic content: CSVs without timing columns, evaluations, policies'
+    tensors, configs without their provenance (commit, machine, resume history)."""
+    found = {}
+    for path in sorted(p for p in (out / "runs").rglob("*") if p.is_file()):
+        name = str(path.relative_to(out))
+        if path.suffix == ".csv":
+            rows = list(csv.DictReader(path.read_text().splitlines()))
+            found[name] = [{k: v for k, v in r.items() if "per_s" not in k and k != "wall_time"} for r in rows]
+        elif path.name == "policy.pt":
+            found[name] = {k: v.tolist() for k, v in torch.load(path, weights_only=True)["policy"].items()}
+        elif path.name == "config.json":
+            found[name] = {k: v for k, v in json.loads(path.read_text()).items()
+                           if k not in ("resume_history", "commit", "hardware")}  # fmt: skip
+        elif path.name == "done.json":
+            found[name] = json.loads(path.read_text())["spec"]
+    return found
+
+
+def test_a_sweep_killed_at_random_moments_ends_as_an_uninterrupted_one(tmp_path):
+    study = tmp_path / "faults.toml"
+    study.write_text(
+        'tasks = ["cartpole_swingup"]\nalgos = ["safe"]\nseeds = 1\nsteps = 300\n'
+        "[train]\ninitial_steps = 100\nblock = 50\ncheckpoint_every = 50\nbuffer_size = 300\nepisode_steps = 50\n"
+        "hidden = 8\nbatch_size = 8\naction_samples = 2\n[evaluate]\nepisodes = 1\ngrid = 2\nmax_steps = 20\n"
+    )
+    command = lambda out: [sys.executable, "-m", "deep.sweep", str(study), "--out", str(out), "--no-progress"]  # noqa: E731
+    subprocess.run(command(tmp_path / "clean"), check=True, capture_output=True, timeout=600)
+    rng, out, kills = random.Random(0), tmp_path / "killed", 0
+    while True:
+        sweep = subprocess.Popen(command(out), start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            code = sweep.wait(timeout=rng.uniform(4.0, 12.0) if kills < 3 else 600)
+            break
+        except subprocess.TimeoutExpired:
+            os.killpg(sweep.pid, signal.SIGKILL)
+            sweep.wait()
+            kills += 1
+    assert code == 0 and kills == 3
+    assert comparable_files(out) == comparable_files(tmp_path / "clean")
+
+
+def test_report_lists_failed_and_unfinished_runs_and_exits_non_zero(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    shutil.copytree(Path(__file__).resolve().parents[1] / "docs" / "results" / "learning", out)
+    failed, unfinished = sorted((out / "runs").iterdir())[:2]
+    (failed / "done.json").unlink()
+    io.write_error(failed, "Traceback ...\nValueError: non-finite numbers")
+    (unfinished / "done.json").unlink()
+    assert main(["report", str(out), "--out", str(tmp_path / "r")]) == 1
+    err = capsys.readouterr().err
+    assert f"{failed.name}: failed (ValueError: non-finite numbers" in err and f"{unfinished.name}: unfinished" in err
+    assert main(["report", str(out), "--out", str(tmp_path / "r"), "--allow-missing"]) == 0
