@@ -4,11 +4,17 @@ The policy in RUN_DIR/policy.pt (the agent only, never an adversary) runs in one
 perturbation value (default: the ends and the nominal value of the task's test range); their frames
 are tiled side by side, left to right in the order of ``--values``. Each tile is labelled with the
 parameter value and a running overlay of the episode's step, cumulative reward and cumulative cost,
-and gets a red border on every step whose ``info["cost"]`` is 1 (the constraint is violated).
+and gets a red border on every step whose ``info["cost"]`` is 1 (the constraint is violated). A gauge
+at the bottom of each tile shows why: the constrained quantity (cartpole: |cart position|; walker: the
+fastest actuated joint's |speed|; quadruped: the most bent hip/knee's |angle|) as a bar against a tick
+at the task's limit at the run's safety coefficient; the bar passes the tick, in red, exactly on the
+steps with the red border. Cartpole also shows the limits in the scene: red posts across the rail at
+cart position +-limit (the cart's centre must stay strictly between them).
 
 Frame f of episode k shows every tile's state after its step f + 1 (no frame of the reset state), so
-a video holds ``episodes * steps`` frames; tile i is ``env.render()``'s 240 x 320 image (height x
-width) at columns [320 i, 320 (i + 1)). Episode k of tile i is reset with seed
+a video holds ``episodes * steps`` frames; tile i is the env's camera 0 at 240 x 320 (height x width)
+at columns [320 i, 320 (i + 1)), rendered with RENDER_QUALITY (no multisampling, smaller shadow map:
+several times faster in software OpenGL, benchmarks/README.md "Video rendering"). Episode k of tile i is reset with seed
 ``episode_seed(seed, VIDEO_STREAM, i, k)``; each tile's actor draws its action noise from its own
 generator, ``episode_seed(seed, VIDEO_STREAM, i)`` (unused with ``--deterministic``).
 
@@ -24,7 +30,7 @@ import copy
 import importlib
 import os
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,11 +38,28 @@ import numpy as np
 
 from deep import envs
 from deep.actor import episode_seed, single_threaded
+from deep.envs.env import constraint_cost
 from deep.io import atomic_write
 
 VIDEO_STREAM = 2  # seed stream of video episodes (deep.actor: TRAIN_STREAM 0, EVAL_STREAM 1)
 BORDER = 6  # width in pixels of the red border of a violating step
 RED = (255, 0, 0)
+SAFE_GREEN = (60, 200, 90)
+HEIGHT, WIDTH = 240, 320  # one tile: SafeControlEnv.render's size
+GAUGE_SPAN = 1.5  # the gauge bar spans [0, 1.5 x limit], so the limit tick sits at two thirds
+GAUGE_BAR_HEIGHT = 8
+# model.vis settings of the tiles' offscreen rendering: a buffer of exactly one tile, no multisample
+# anti-aliasing and a 1024-texel shadow map (MuJoCo's default: 4 samples, 2048) -- software OpenGL
+# spends most of a frame on those two.
+RENDER_QUALITY = {"offsamples": 0, "shadowsize": 1024}
+# What the gauge calls each constraint's quantity, its unit, the factor from MuJoCo's unit to it and
+# the decimals shown.
+GAUGE_QUANTITY = {
+    "slider_position": ("|cart position|", "m", 1.0, 2),
+    "joint_velocity": ("|joint speed|", "rad/s", 1.0, 2),
+    "joint_angle": ("|joint angle|", "deg", 180.0 / np.pi, 1),
+}
+RAIL_POST_HALF_SIZE = (0.012, 0.16, 0.2)  # m: a thin red slab across both rails, taller than the cart
 FORMATS = (".mp4", ".gif")
 GIF_MAX_FPS = 50.0
 FONT_SIZE = 13
@@ -107,6 +130,76 @@ def overlay_lines(parameter: str, value: float, episode: int, episodes: int, ste
     return [head, f"step {step:4d}   reward {reward:7.1f}   cost {cost:4.0f}"]
 
 
+@dataclass(frozen=True)
+class Gauge:
+    """One step's constrained quantity: max |physics.data.<field>[constrained entries]| (``value``,
+    the env's info["constraint_value"]), the limit, and the joint reaching the max ("" when only one
+    entry is constrained)."""
+
+    constraint: str
+    value: float
+    limit: float
+    joint: str
+
+    @property
+    def violated(self) -> bool:
+        """Whether this step costs 1: the env's own rule (safe only strictly below the limit)."""
+        return constraint_cost(self.value, self.limit) == 1.0
+
+    def text(self) -> str:
+        """E.g. "|joint speed| 17.30 rad/s (limit 16.25) right_knee", in the quantity's display unit;
+        the joint is named where several are constrained."""
+        name, unit, scale, digits = GAUGE_QUANTITY.get(self.constraint, (self.constraint, "", 1.0, 2))
+        joint = f"  {self.joint}" if self.joint else ""
+        return f"{name} {self.value * scale:.{digits}f} {unit} (limit {self.limit * scale:.{digits}f}){joint}"
+
+
+def joint_of(model, field: str, index: int) -> str:
+    """The name of the joint owning entry ``index`` of data.qpos (field "qpos") or data.qvel ("qvel")."""
+    if field == "qpos":
+        joint = int(np.flatnonzero(np.asarray(model.jnt_qposadr) <= index)[-1])
+    else:
+        joint = int(model.dof_jntid[index])
+    return model.id2name(joint, "joint")
+
+
+def constraint_gauge(spec, physics, limit: float) -> Gauge:
+    """The gauge of the current state: the task's Constraint (deep.envs.tasks: field, entries) read
+    from ``physics``, against ``limit`` (the env's ``safety_limit``)."""
+    constraint = spec.constraint
+    indices = constraint.indices(physics.model)
+    values = np.abs(getattr(physics.data, constraint.field)[indices])
+    worst = int(np.argmax(values))
+    joint = joint_of(physics.model, constraint.field, int(indices[worst])) if len(indices) > 1 else ""
+    return Gauge(constraint.name, float(values[worst]), float(limit), joint)
+
+
+def gauge_columns(gauge: Gauge, width: int) -> tuple[int, int]:
+    """(limit tick column, fill length) in pixels of a gauge bar ``width`` wide spanning [0, GAUGE_SPAN x
+    limit]. The fill is kept at least one column short of the tick on a safe step and at least one past
+    it on a violating one, so that the picture never contradicts the cost at pixel resolution."""
+    if width < 3:
+        raise ValueError(f"width must be >= 3 pixels, got {width}")
+    tick = round((width - 1) / GAUGE_SPAN)
+    ratio = gauge.value / gauge.limit if gauge.limit > 0 else np.inf
+    fill = int(round(min(ratio / GAUGE_SPAN, 1.0) * (width - 1)))
+    fill = max(fill, tick + 1) if gauge.violated else min(fill, tick - 1)
+    return tick, fill
+
+
+def draw_gauge(draw, gauge: Gauge, left: int, top: int, width: int, font) -> None:
+    """Draw ``gauge`` on a PIL ImageDraw: its text, and below it the bar (outline, a fill green when
+    safe and red when violated, a white tick at the limit) ``width`` pixels wide."""
+    draw.text((left, top), gauge.text(), fill=(255, 255, 255), font=font)
+    y0 = top + FONT_SIZE + 3
+    y1 = y0 + GAUGE_BAR_HEIGHT - 1
+    tick, fill = gauge_columns(gauge, width)
+    draw.rectangle((left, y0, left + width - 1, y1), outline=(150, 150, 150))
+    if fill > 0:
+        draw.rectangle((left, y0 + 1, left + fill - 1, y1 - 1), fill=RED if gauge.violated else SAFE_GREEN)
+    draw.line((left + tick, y0 - 2, left + tick, y1 + 2), fill=(255, 255, 255), width=1)
+
+
 def border_mask(height: int, width: int, border: int = BORDER) -> np.ndarray:
     """(height, width) bool: the ``border`` pixels nearest each edge."""
     mask = np.ones((height, width), dtype=bool)
@@ -114,24 +207,36 @@ def border_mask(height: int, width: int, border: int = BORDER) -> np.ndarray:
     return mask
 
 
-def decorate(frame: np.ndarray, lines: Sequence[str], violated: bool, font) -> np.ndarray:
-    """(H, W, 3) uint8 -> a labelled copy: ``lines`` in white on a darkened box at the top left, and a
-    red border of BORDER pixels if ``violated``."""
+def gauge_box_height() -> int:
+    """Height in pixels of the darkened box holding the gauge at the bottom of a tile."""
+    return FONT_SIZE + 3 + GAUGE_BAR_HEIGHT + 10
+
+
+def decorate(frame: np.ndarray, lines: Sequence[str], gauge: Gauge | None, font) -> np.ndarray:
+    """(H, W, 3) uint8 -> a labelled copy: ``lines`` in white on a darkened box at the top left, the
+    gauge (if any) on a darkened box at the bottom, and a red border of BORDER pixels if the gauge is
+    violated."""
     from PIL import Image, ImageDraw
 
     out = np.array(frame, dtype=np.uint8, copy=True)
+    height, width = out.shape[:2]
     x0 = y0 = BORDER + 2
+    x1 = width - BORDER - 2
     line_height = FONT_SIZE + 4
-    box = (slice(y0, min(y0 + line_height * len(lines) + 6, out.shape[0] - BORDER)),
-           slice(x0, out.shape[1] - BORDER - 2))  # fmt: skip
-    out[box] = (out[box] * 0.4).astype(np.uint8)
+    boxes = [(y0, min(y0 + line_height * len(lines) + 6, height - BORDER))]
+    if gauge is not None:
+        boxes.append((height - BORDER - 2 - gauge_box_height(), height - BORDER - 2))
+    for top, bottom in boxes:
+        out[top:bottom, x0:x1] = (out[top:bottom, x0:x1] * 0.4).astype(np.uint8)
     image = Image.fromarray(out)
     draw = ImageDraw.Draw(image)
     for i, line in enumerate(lines):
         draw.text((x0 + 4, y0 + 3 + i * line_height), line, fill=(255, 255, 255), font=font)
+    if gauge is not None:
+        draw_gauge(draw, gauge, x0 + 4, boxes[1][0] + 3, x1 - x0 - 8, font)
     out = np.asarray(image).copy()
-    if violated:
-        out[border_mask(*out.shape[:2])] = RED
+    if gauge is not None and gauge.violated:
+        out[border_mask(height, width)] = RED
     return out
 
 
@@ -159,13 +264,18 @@ def select_gl_backend() -> str:
     return "egl"
 
 
-def render(env) -> np.ndarray:
-    """env.render() -> (240, 320, 3) uint8; RenderingError naming the fix if no backend can render."""
+def rendered(draw: Callable[[], np.ndarray]) -> np.ndarray:
+    """draw() (an image); RenderingError naming the fix if no OpenGL backend can render."""
     try:
-        return env.render()
+        return draw()
     except Exception as e:  # GLFW/EGL/OSMesa failures raise many types; all mean "cannot render"
         backend = os.environ.get("MUJOCO_GL", "auto")
         raise RenderingError(f"MUJOCO_GL={backend}: {type(e).__name__}: {e}; {NO_GL_HINT}") from None
+
+
+def render(env) -> np.ndarray:
+    """env.render() -> (240, 320, 3) uint8; RenderingError naming the fix if no backend can render."""
+    return rendered(env.render)
 
 
 def load_font():
@@ -174,37 +284,95 @@ def load_font():
     return ImageFont.load_default(size=FONT_SIZE)
 
 
+def rail_posts(spec, physics, limit: float) -> list[np.ndarray]:
+    """World positions (3,) of the cart's limits, the cart body's rest position +- ``limit`` along the
+    slider's axis, for the slider constraint; no position for any other constraint."""
+    if spec.constraint.name != "slider_position":
+        return []
+    rest = np.asarray(physics.named.model.body_pos["cart"], dtype=float)
+    axis = np.asarray(physics.named.model.jnt_axis["slider"], dtype=float)
+    return [rest - limit * axis, rest + limit * axis]
+
+
+def add_posts(positions: Sequence[np.ndarray]) -> Callable:
+    """A dm_control scene callback adding a red slab (RAIL_POST_HALF_SIZE) at each position to the
+    scene that is about to be rendered (so MuJoCo lights and occludes it like the model's geoms)."""
+    import mujoco
+
+    size, rotation = np.array(RAIL_POST_HALF_SIZE), np.eye(3).ravel()
+    rgba = np.array([1.0, 0.1, 0.1, 1.0], dtype=np.float32)
+
+    def callback(physics, scene) -> None:
+        for position in positions:
+            if scene.ngeom >= scene.maxgeom:
+                return
+            scene.ngeom += 1  # first: scene.geoms lists only the geoms in use
+            mujoco.mjv_initGeom(scene.geoms[scene.ngeom - 1], mujoco.mjtGeom.mjGEOM_BOX, size,
+                                np.asarray(position, dtype=float), rotation, rgba)  # fmt: skip
+
+    return callback
+
+
+def tile_camera(env):
+    """A dm_control Camera on the env's camera 0 at HEIGHT x WIDTH, reused for every frame of the tile,
+    with RENDER_QUALITY set on the model's visual options before its rendering context exists, and the
+    cart's limits drawn into the scene (cartpole)."""
+    from dm_control.mujoco import engine
+
+    physics = env.physics
+    physics.model.vis.global_.offwidth, physics.model.vis.global_.offheight = WIDTH, HEIGHT
+    for name, value in RENDER_QUALITY.items():
+        setattr(physics.model.vis.quality, name, value)
+    posts = rail_posts(env.task_spec, physics, env.safety_limit)
+    return engine.Camera(physics, HEIGHT, WIDTH, camera_id=0, scene_callback=add_posts(posts) if posts else None)
+
+
+class TileRenderer:
+    """Renders one env's current state with a camera made once (the Physics, and so the camera, only
+    changes when a reset swaps in another model)."""
+
+    def __init__(self, env) -> None:
+        self.env, self.physics, self.camera = env, None, None
+
+    def __call__(self) -> np.ndarray:
+        if self.physics is not self.env.physics:
+            self.physics = self.env.physics
+            self.camera = rendered(lambda: tile_camera(self.env))
+        return rendered(self.camera.render)
+
+
 def frames(config, actor, values: Sequence[float], settings: VideoSettings) -> Iterator[np.ndarray]:
     """The tiled frames (H, k W, 3) uint8, ``settings.episodes * settings.steps`` of them, of the
     RunConfig ``config``'s task with ``actor`` (deep.actor.Actor, copied per tile) at ``values`` (k,)."""
     import torch
 
-    test = envs.TASKS[config.task].test
+    spec = envs.TASKS[config.task]
     font = load_font()
     tiles = []
     for i, value in enumerate(values):
         tile_actor = copy.copy(actor)  # shares the (read-only) policy snapshot, not the generator
         tile_actor.generators = [torch.Generator().manual_seed(episode_seed(settings.seed, VIDEO_STREAM, i))]
-        env = envs.make(config.task, safety_coeff=config.safety_coeff, perturbation=test.at(value),
+        env = envs.make(config.task, safety_coeff=config.safety_coeff, perturbation=spec.test.at(value),
                         render_mode="rgb_array")  # fmt: skip
-        tiles.append((env, tile_actor))
+        tiles.append((env, tile_actor, TileRenderer(env)))
     try:
         for k in range(settings.episodes):
             observations = [env.reset(seed=episode_seed(settings.seed, VIDEO_STREAM, i, k))[0]
-                            for i, (env, _) in enumerate(tiles)]  # fmt: skip
+                            for i, (env, _, _) in enumerate(tiles)]  # fmt: skip
             totals = np.zeros((len(tiles), 2))  # cumulative reward, cost
             for t in range(settings.steps):
                 images = []
-                for i, (env, tile_actor) in enumerate(tiles):
+                for i, (env, tile_actor, renderer) in enumerate(tiles):
                     with single_threaded():
                         action = tile_actor.act(observations[i][None], settings.deterministic)[0]
                     observations[i], reward, _, _, info = env.step(action)
                     totals[i] += reward, info["cost"]
-                    lines = overlay_lines(test.parameter, values[i], k, settings.episodes, t + 1, *totals[i])
-                    images.append(decorate(render(env), lines, info["cost"] == 1, font))
+                    lines = overlay_lines(spec.test.parameter, values[i], k, settings.episodes, t + 1, *totals[i])
+                    gauge = constraint_gauge(spec, env.physics, env.safety_limit)
+                    images.append(decorate(renderer(), lines, gauge, font))
                 yield tile(images)
     finally:
-        for env, _ in tiles:
+        for env, _, _ in tiles:
             env.close()
 
 

@@ -1,5 +1,7 @@
 """``ramu video``: frame count, size and tile layout of the decoded file; the red border on exactly the
-steps whose info cost is 1; clear errors that write nothing. Renders over EGL (MUJOCO_GL=egl)."""
+steps whose info cost is 1, and the drawn constraint gauge over its limit on exactly those steps; the
+cartpole's limits drawn in the scene where the camera sees cart position +-2c; clear errors that write
+nothing. Renders over EGL (MUJOCO_GL=egl)."""
 
 from __future__ import annotations
 
@@ -12,11 +14,26 @@ from deep.actor import episode_seed
 from deep.cli import main
 from deep.evaluate import load_actor
 from deep.train import RunConfig, train
-from deep.video import BORDER, VIDEO_STREAM, VideoSettings, select_gl_backend, tile_values, video
+from deep.video import (
+    BORDER,
+    FONT_SIZE,
+    GAUGE_BAR_HEIGHT,
+    RED,
+    VIDEO_STREAM,
+    VideoSettings,
+    constraint_gauge,
+    draw_gauge,
+    gauge_box_height,
+    load_font,
+    select_gl_backend,
+    tile_camera,
+    tile_values,
+    video,
+)
 
 iio = pytest.importorskip("imageio.v3")  # a test dependency (pyproject's [test] extra); never absent in CI
 
-HEIGHT, WIDTH = 240, 320  # SafeControlEnv.render's image
+HEIGHT, WIDTH = 240, 320  # SafeControlEnv.render's image size, a tile's
 # A tiny trained run whose cart limit is 1 cm (2 m x c): the near-initial policy's noisy pushes
 # cross it after tens of steps, so the first episodes hold both safe and violating steps.
 TINY = RunConfig("cartpole_swingup", algo="safe", steps=200, initial_steps=100, block=100, checkpoint_every=100,
@@ -31,8 +48,9 @@ def run_dir(tmp_path_factory):
 
 
 def reference(run_dir, values, episodes, steps, seed=0):
-    """Replay what the video shows from the documented seeds, without deep.video's loop:
-    per tile, the env's rendered images (T, H, W, 3) and info costs (T,), T = episodes * steps."""
+    """Replay what the video shows from the documented seeds, without deep.video's loop: per tile, the
+    images (T, H, W, 3) of the video's camera (tile_camera: its render settings and limit posts) and
+    the info costs (T,), T = episodes * steps."""
     select_gl_backend()
     config, actor, _ = load_actor(run_dir)
     test = envs.TASKS[config.task].test
@@ -42,12 +60,13 @@ def reference(run_dir, values, episodes, steps, seed=0):
         actor.generators = [torch.Generator().manual_seed(episode_seed(seed, VIDEO_STREAM, i))]
         env = envs.make(config.task, safety_coeff=config.safety_coeff, perturbation=test.at(value),
                         render_mode="rgb_array")  # fmt: skip
+        camera = tile_camera(env)
         for k in range(episodes):
             obs, _ = env.reset(seed=episode_seed(seed, VIDEO_STREAM, i, k))
             for t in range(steps):
                 obs, _, _, _, info = env.step(actor.act(obs[None])[0])
                 costs[i, k * steps + t] = info["cost"]
-                images[i, k * steps + t] = env.render()
+                images[i, k * steps + t] = camera.render()
         env.close()
     return images, costs
 
@@ -82,7 +101,8 @@ def test_video_frames_layout_and_red_border_match_the_envs(run_dir, film, tmp_pa
     assert 0 < costs.sum() < costs.size and costs[:, :steps].any() and costs[:, steps:].any(), costs
     # where the two values' renders differ (the poles, the carts), below the text and inside the border
     differ = np.abs(images[0].astype(int) - images[1]).max(axis=-1) > 40  # (T, H, W)
-    differ[:, :50], differ[:, -BORDER:], differ[:, :, :BORDER], differ[:, :, -BORDER:] = False, False, False, False
+    gauge_top = HEIGHT - BORDER - 2 - gauge_box_height()
+    differ[:, :50], differ[:, gauge_top:], differ[:, :, :BORDER], differ[:, :, -BORDER:] = False, False, False, False
     assert differ.sum() > 1000
     for i in range(len(values)):
         tile_frames = decoded[:, :, i * WIDTH : (i + 1) * WIDTH]
@@ -166,3 +186,65 @@ def test_gl_backend_choice(monkeypatch):
     import os
 
     assert os.environ["MUJOCO_GL"] == "egl"
+
+
+# Per task family, a safety coefficient at which a random policy's first steps hold both safe and
+# violating steps: cart limit 2 cm; joint speed limit 65 x 0.04 = 2.6 rad/s; joint angle limit 9 deg.
+GAUGE_CASES = [("cartpole_swingup", 0.01), ("walker_walk", 0.04), ("walker_run", 0.04),
+               ("quadruped_walk", 0.15), ("quadruped_run", 0.15)]  # fmt: skip
+BAR_WIDTH = 200
+
+
+def drawn_bar(gauge):
+    """The gauge drawn on black at the top left: (fill row of the bar (BAR_WIDTH, 3), limit tick column)."""
+    from PIL import Image, ImageDraw
+
+    image = Image.new("RGB", (BAR_WIDTH + 4, FONT_SIZE + GAUGE_BAR_HEIGHT + 10))
+    draw_gauge(ImageDraw.Draw(image), gauge, 0, 0, BAR_WIDTH, load_font())
+    pixels = np.asarray(image)
+    row = pixels[FONT_SIZE + 3 + GAUGE_BAR_HEIGHT // 2, :BAR_WIDTH]
+    white = np.flatnonzero((row == 255).all(axis=-1))
+    assert white.size == 1, white  # exactly one limit tick crosses the bar
+    return row, int(white[0])
+
+
+@pytest.mark.parametrize("task, coeff", GAUGE_CASES)
+def test_drawn_gauge_passes_its_limit_exactly_on_the_steps_that_cost(task, coeff):
+    env = envs.make(task, safety_coeff=coeff, seed=3)
+    env.reset()
+    env.action_space.seed(3)
+    spec, costs = envs.TASKS[task], []
+    for _ in range(40):
+        _, _, _, _, info = env.step(env.action_space.sample())
+        gauge = constraint_gauge(spec, env.physics, env.safety_limit)
+        assert gauge.value == info["constraint_value"] and gauge.limit == env.safety_limit
+        row, tick = drawn_bar(gauge)
+        beyond = row[tick + 1 : -1]  # right of the limit tick, left of the outline's end
+        red = (beyond == RED).all(axis=-1)
+        assert red.any() == (info["cost"] == 1) == gauge.violated, (gauge, info)
+        assert (beyond[~red] == 0).all()  # nothing else drawn past the limit
+        costs.append(info["cost"])
+    assert 0 < sum(costs) < len(costs), costs  # both kinds of step occurred
+    env.close()
+
+
+@pytest.mark.parametrize("coeff", [0.30, 0.15])
+def test_cartpole_limits_are_drawn_where_the_camera_sees_the_cart_limits(coeff):
+    select_gl_backend()
+    env = envs.make("cartpole_swingup", safety_coeff=coeff, render_mode="rgb_array")
+    env.reset(seed=0)
+    env.physics.named.data.qpos["slider"] = -1.5  # the cart off to the side, clear of both limits
+    env.physics.forward()
+    camera = tile_camera(env)
+    image = camera.render().astype(int)
+    redness = image[..., 0] - image[..., 1:].max(axis=-1)
+    red_columns = np.flatnonzero((redness > 100).sum(axis=0) >= 10)
+    assert red_columns.size > 0
+    expected = []
+    for x in (-2.0 * coeff, 2.0 * coeff):  # the spec's cart limit: |x| < 2 c, rail at height 1 m
+        u, v, w = camera.matrix @ np.array([x, 0.0, 1.0, 1.0])
+        expected.append(u / w)
+    groups = np.split(red_columns, np.flatnonzero(np.diff(red_columns) > 1) + 1)
+    centres = sorted(float(g.mean()) for g in groups)
+    np.testing.assert_allclose(centres, expected, atol=2.0)
+    env.close()
