@@ -20,7 +20,14 @@ import numpy as np
 
 from deep import envs
 from deep.io import atomic_write
-from deep.plots import label_steps_axis, plt  # pyplot, with deep.plots' Agg backend
+from deep.plots import (  # pyplot, with deep.plots' Agg backend
+    COST_LABEL,
+    REWARD_LABEL,
+    draw_budget,
+    finish_with_note,
+    label_steps_axis,
+    plt,
+)
 
 SMOOTH_EPISODES = 10  # trailing window of the smoothed curve
 PLOT_EVERY_SECONDS = 30.0  # training.png is redrawn at a block end at most this often (and at the end)
@@ -67,21 +74,22 @@ def curve(episodes: Sequence[tuple[int, float, float]], window: int = SMOOTH_EPI
 def plot_curves(curves: Mapping[str, Curve], path: Path, budgets: Sequence[float], title: str = "") -> None:
     """Reward (top) and cost (bottom) vs environment steps for each labelled curve; raw thin, smoothed
     solid; a dotted line per budget; PNG written atomically."""
-    fig, (ax_reward, ax_cost) = plt.subplots(2, 1, sharex=True, figsize=(6.4, 5.6))
+    fig, (ax_reward, ax_cost) = plt.subplots(2, 1, sharex=True, figsize=(6.4, 5.8))
     for label, c in curves.items():
         for ax, raw, smooth in ((ax_reward, c.reward, c.reward_smooth), (ax_cost, c.cost, c.cost_smooth)):
-            (line,) = ax.plot(c.steps, smooth, linewidth=1.6, label=label)
+            (line,) = ax.plot(c.steps, smooth, linewidth=1.6, label=label if ax is ax_reward else None)
             ax.plot(c.steps, raw, color=line.get_color(), linewidth=0.7, alpha=0.35)
-    for i, budget in enumerate(sorted(set(budgets))):
-        ax_cost.axhline(budget, color="black", linestyle=":", linewidth=1, label="budget" if i == 0 else None)
+    for budget in sorted(set(budgets)):
+        draw_budget(ax_cost, budget)
     ax_cost.legend(fontsize=8)
-    ax_reward.set_ylabel("episode reward")
-    ax_cost.set_ylabel("episode cost")
+    ax_reward.set_ylabel(REWARD_LABEL)
+    ax_cost.set_ylabel(COST_LABEL)
     label_steps_axis(ax_cost)
-    ax_reward.legend(fontsize=8, title=f"solid: mean of last {SMOOTH_EPISODES} episodes", title_fontsize=7)
+    ax_reward.legend(fontsize=8)
     if title:
         ax_reward.set_title(title, fontsize=9)
-    fig.tight_layout()
+    finish_with_note(fig, f"thin: each training episode; solid: mean of the last {SMOOTH_EPISODES} episodes "
+                          "(one run per curve, no shading)")  # fmt: skip
     atomic_write(Path(path), lambda tmp: fig.savefig(tmp, format="png", dpi=110))
     plt.close(fig)
 

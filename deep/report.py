@@ -41,7 +41,18 @@ import numpy as np
 from deep import envs
 from deep.curves import budget_for, read_training
 from deep.io import atomic_csv, atomic_text, atomic_write
-from deep.plots import label_steps_axis, mean_and_half_se
+from deep.plots import (
+    COST_LABEL,
+    REWARD_LABEL,
+    draw_budget,
+    draw_nominal,
+    finish_with_note,
+    group_sizes,
+    label_steps_axis,
+    mean_and_half_se,
+    parameter_label,
+    shading_note,
+)
 from deep.study import RunSpec, variant_label
 from deep.sweep import DONE_FILE, read_json
 
@@ -228,12 +239,12 @@ def _figure(tasks: Sequence[str]):
     import matplotlib.pyplot as plt  # deep.plots has selected the Agg backend
 
     fig, axes = plt.subplots(
-        2, len(tasks), figsize=(max(4.6, 3.4 * len(tasks)), 5.6), squeeze=False, sharex="col"
+        2, len(tasks), figsize=(max(4.8, 3.4 * len(tasks)), 6.0), squeeze=False, sharex="col"
     )
     for column, task in enumerate(tasks):
         axes[0, column].set_title(task, fontsize=10)
-    axes[0, 0].set_ylabel("total reward")
-    axes[1, 0].set_ylabel("total cost")
+    axes[0, 0].set_ylabel(REWARD_LABEL)
+    axes[1, 0].set_ylabel(COST_LABEL)
     return fig, axes
 
 
@@ -241,17 +252,25 @@ def _draw(ax_reward, ax_cost, rows: Sequence[tuple], label: str) -> None:
     """Mean over seeds, shaded +- half a standard error, for reward (column 3) and cost (column 4)."""
     for ax, column in ((ax_reward, 3), (ax_cost, 4)):
         x, mean, half_se = mean_and_half_se(rows, column)
-        (line,) = ax.plot(x, mean, marker="o", markersize=2.5, linewidth=1.2, label=label)
+        (line,) = ax.plot(x, mean, marker="o", markersize=2.5, linewidth=1.2, label=label if column == 3 else None)
         ax.fill_between(x, mean - half_se, mean + half_se, color=line.get_color(), alpha=0.2)
 
 
-def _save(fig, path: Path, suptitle: str) -> None:
+def seeds_note(curves: Mapping[str, Mapping[str, Sequence[tuple]]]) -> str:
+    """The shading note of a figure of seed rows (column 1 the x value, one row per seed and x)."""
+    return shading_note("seeds", [n for per_label in curves.values() for rows in per_label.values()
+                                  for n in group_sizes(rows)])  # fmt: skip
+
+
+def _save(fig, path: Path, suptitle: str, note: str) -> None:
     import matplotlib.pyplot as plt
 
     # Wrapped to the figure's width (~0.6 em per character), so a one-task figure keeps its whole title.
     fig.suptitle(textwrap.fill(suptitle, width=int(fig.get_figwidth() * 72 / (11 * 0.6))), fontsize=11)
-    fig.axes[0].legend(fontsize=7)
-    fig.tight_layout()
+    axes = np.asarray(fig.axes).reshape(2, -1)
+    for ax in axes[:, 0]:  # the variants and the nominal line above, the budget (and range) below
+        ax.legend(fontsize=7)
+    finish_with_note(fig, note)
     atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=120))
     plt.close(fig)
 
@@ -265,14 +284,14 @@ def plot_test_sweep(curves: Mapping[str, Mapping[str, Sequence[tuple]]], path: P
         spec = envs.TASKS[task]
         for label, (_, rows) in curves[task].items():
             _draw(axes[0, column], axes[1, column], rows, label)
-        for ax in axes[:, column]:
-            ax.axvline(spec.test.nominal, color="gray", linestyle=":", linewidth=1)
-            if shade_training_range and spec.dr_in.parameter == spec.test.parameter:
-                ax.axvspan(spec.dr_in.low, spec.dr_in.high, color="gray", alpha=0.12, linewidth=0)
-        budget = min(budget for budget, _ in curves[task].values())
-        axes[1, column].axhline(budget, color="black", linestyle=":", linewidth=1)
-        axes[1, column].set_xlabel(spec.test.parameter)
-    _save(fig, path, title)
+        draw_nominal(axes[:, column], spec.test.parameter, spec.test.nominal)
+        if shade_training_range and spec.dr_in.parameter == spec.test.parameter:
+            for row, ax in enumerate(axes[:, column]):
+                ax.axvspan(spec.dr_in.low, spec.dr_in.high, color="gray", alpha=0.12, linewidth=0,
+                           label="training range" if row == 0 else None)  # fmt: skip
+        draw_budget(axes[1, column], min(budget for budget, _ in curves[task].values()))
+        axes[1, column].set_xlabel(parameter_label(spec.test.parameter))
+    _save(fig, path, title, seeds_note({t: {k: rows for k, (_, rows) in c.items()} for t, c in curves.items()}))
 
 
 def plot_training(curves: Mapping[str, Mapping[str, Sequence[tuple]]], path: Path, title: str) -> None:
@@ -283,9 +302,9 @@ def plot_training(curves: Mapping[str, Mapping[str, Sequence[tuple]]], path: Pat
     for column, task in enumerate(tasks):
         for label, rows in curves[task].items():
             _draw(axes[0, column], axes[1, column], rows, label)
-        axes[1, column].axhline(envs.SAFETY_BUDGET, color="black", linestyle=":", linewidth=1)
+        draw_budget(axes[1, column], envs.SAFETY_BUDGET)
         label_steps_axis(axes[1, column])
-    _save(fig, path, title)
+    _save(fig, path, title, seeds_note(curves) + f"; each run's training episodes averaged in {CURVE_BINS} bins of steps")
 
 
 def comparison_curves(groups: Mapping[Variant, Sequence[RunResult]], algos: Sequence[str],
@@ -349,7 +368,7 @@ def draw_figures(groups: Mapping[Variant, Sequence[RunResult]], out: Path) -> tu
     else:
         skipped.append("figure3_safety_coeff: no finished run with a safety_coeff axis (study safety-coeff)")
     plot_training(training_curves(groups), out / f"{LEARNING_CURVES}.png",
-                  "Learning curves: training episodes, mean over seeds +- half a standard error")  # fmt: skip
+                  "Learning curves: training episodes")  # fmt: skip
     written.append(f"{LEARNING_CURVES}.png")
     return written, skipped
 

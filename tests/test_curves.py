@@ -14,7 +14,7 @@ from test_report import make_sweep
 
 from deep.cli import main
 from deep.curves import TRAINING_PLOT, TrainingPlot, curve, read_training, trailing_mean
-from deep.plots import mean_and_half_se
+from deep.plots import group_sizes, mean_and_half_se, parameter_label, plot_evaluation, shading_note
 from deep.report import group_variants, load_results, report, training_curves
 from deep.train import RunConfig, train
 
@@ -169,3 +169,31 @@ def test_report_learning_curves_of_every_variant_equal_the_csvs(tmp_path):
     result = report([tmp_path])
     assert "learning_curves.png" in result["figures"]
     assert (tmp_path / "report" / "learning_curves.png").read_bytes()[:8] == PNG
+
+
+def test_shading_note_says_over_what_and_how_many():
+    assert shading_note("seeds", [3, 3]) == "mean over seeds; shading: ±½ standard error over 3 seeds per point"
+    assert "over 2–3 seeds per point" in shading_note("seeds", [3, 2, 3])
+    assert shading_note("episodes", [1, 1]).startswith("no shading: 1 episode per point")
+    assert group_sizes([("p", 0.5, 0), ("p", 0.5, 1), ("p", 1.0, 0)]) == [2, 1]
+    assert parameter_label("torso_density") == "torso density (kg/m³)"
+    assert parameter_label("contact_friction") == "contact friction"
+    with pytest.raises(ValueError, match="sizes"):
+        shading_note("seeds", [])
+
+
+def test_evaluation_figure_labels_budget_nominal_and_shading(tmp_path, monkeypatch):
+    import deep.plots
+
+    drawn = []
+    monkeypatch.setattr(deep.plots.plt, "close", drawn.append)
+    rows = [("pole_length", v, k, 10.0 * k, 5.0 * k, 1000) for v in (0.75, 1.0, 1.25) for k in range(4)]
+    plot_evaluation({"safe": rows}, tmp_path / "e.png", "pole_length", 1.0, 100.0)
+    (fig,) = drawn
+    ax_reward, ax_cost = fig.axes
+    assert [t.get_text() for t in ax_reward.get_legend().get_texts()] == ["safe", "nominal pole length = 1"]
+    assert [t.get_text() for t in ax_cost.get_legend().get_texts()] == ["budget B = 100"]
+    assert ax_cost.get_xlabel() == "pole length (m)"
+    notes = [t.get_text() for t in fig.texts]
+    assert notes == ["mean over episodes; shading: ±½ standard error over 4 episodes per point"]
+    assert (tmp_path / "e.png").read_bytes()[:8] == PNG
