@@ -137,8 +137,10 @@ class Collector:
         """Whether no active member has an episode in progress."""
         return all(o is None for o, a in zip(self.obs, self.active) if a)
 
-    def collect(self, steps: int, on_step=None) -> list[Collected | None]:
+    def collect(self, steps: int, on_step=None, end_episodes: bool = False) -> list[Collected | None]:
         """Run ``steps`` environment steps of every active member (None for the inactive ones).
+        ``end_episodes``: the episodes in progress after the last step end there (a time limit, as
+        ``max_episode_steps``): the run's last block, so that it ends at an episode boundary.
 
         Each member's block of action noise is drawn up front, ``steps`` x A standard normals in one
         call on its generator, so a generator's state at a block end depends only on the steps
@@ -181,7 +183,8 @@ class Collector:
                 totals[2] += 1
                 self.obs[m] = next_obs
                 episode = None
-                if terminated or truncated or totals[2] >= self.max_episode_steps:
+                cut = end_episodes and t == steps - 1
+                if terminated or truncated or cut or totals[2] >= self.max_episode_steps:
                     episode = Episode(self.episodes[m], self.step, totals[0], totals[1], int(totals[2]))
                     finished[m].append(episode)
                     self.episodes[m], self.obs[m], self.totals[m] = self.episodes[m] + 1, None, [0.0, 0.0, 0.0]

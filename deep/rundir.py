@@ -85,8 +85,8 @@ def require_new(directory: Path, flag: str = "--out") -> None:
     held = sorted(p.name for p in directory.iterdir() if p.name != LOCK_FILE)
     if held:
         shown = ", ".join(held[:4]) + (", ..." if len(held) > 4 else "")
-        hint = (f"resume it with --resume {directory}" if (directory / "config.json").exists()
-                else "it is not a run directory")  # fmt: skip
+        is_run = any((directory / name).exists() for name in ("config.json", "checkpoint.pt"))
+        hint = f"it holds a run: resume it with --resume {directory}" if is_run else "it is not a run directory"
         raise ValueError(f"{flag} {directory} is not empty ({shown}): {hint}, or choose another {flag}")
 
 

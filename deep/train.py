@@ -205,7 +205,9 @@ class Run:
         self.actor.sync([m.policy for m in learner.members], learner.obs_mean, learner.obs_std)
         extension.sync(learner)
         start = time.perf_counter()
-        collected = self.collector.collect(length, on_step)
+        # The run's last block cuts the episodes in progress at its end, so that every run ends at an
+        # episode boundary, where it is checkpointed and can be extended.
+        collected = self.collector.collect(length, on_step, end_episodes=self.step + length >= self.config.steps)
         collect_time = time.perf_counter() - start
         for k, block in enumerate(collected):
             if block is None:
