@@ -89,6 +89,44 @@ class Hyperparameters:
 
 
 PAPER = Hyperparameters()
+USER_PREFIX = "user:"  # a risk spec naming a registered user distortion, e.g. "user:sqrt"
+USER_DISTORTIONS: dict[str, ramu_ref.Distortion] = {}
+
+
+def distortion_spec(distortion: ramu_ref.Distortion) -> str:
+    """The spec a run records for ``distortion``: "wang:0.75" for a built-in (``parse_distortion``
+    reads it back exactly), "user:NAME" for a user-supplied g (``register_distortion``)."""
+    if not isinstance(distortion, ramu_ref.Distortion):
+        raise ValueError(f"expected a ramu_ref.Distortion or a spec string, got {type(distortion).__name__}")
+    if distortion.identity is not None:  # ramu_ref.distortion(g, name): a user's g
+        return register_distortion(distortion)
+    return ":".join([distortion.name, *(repr(float(v)) for _, v in distortion.params)])
+
+
+def register_distortion(distortion: ramu_ref.Distortion) -> str:
+    """Make a user distortion (``ramu_ref.distortion(g, name)``) known to runs by its name; returns its
+    spec "user:NAME". A run that records it can be resumed or evaluated in another process once the
+    same g is registered there again (``resolve_distortion`` says so when it is not)."""
+    if distortion.identity is None:
+        return distortion_spec(distortion)
+    known = USER_DISTORTIONS.get(distortion.name)
+    if known is not None and known != distortion:
+        raise ValueError(f"another user distortion is already registered as {distortion.name!r}; give this one "
+                         "its own name")  # fmt: skip
+    USER_DISTORTIONS[distortion.name] = distortion
+    return USER_PREFIX + distortion.name
+
+
+def resolve_distortion(spec: str) -> ramu_ref.Distortion:
+    """The distortion of a recorded spec: a built-in (``ramu_ref.parse_distortion``) or a registered one."""
+    if isinstance(spec, str) and spec.startswith(USER_PREFIX):
+        name = spec.removeprefix(USER_PREFIX)
+        if name not in USER_DISTORTIONS:
+            raise ValueError(f"{spec!r} is a user distortion that this process does not know: call "
+                             f"deep.config.register_distortion(ramu_ref.distortion(g, {name!r})) with the run's g "
+                             "first")  # fmt: skip
+        return USER_DISTORTIONS[name]
+    return ramu_ref.parse_distortion(spec)
 # Fields that say where and how a run executes, not what it is: a resume may change them (deep/cli.py).
 PROCESS_FIELDS = ("device", "threads", "tensorboard")
 
@@ -99,6 +137,7 @@ class RunConfig:
 
     task: str
     algo: str = "ramu"
+    # A spec string ("wang:0.75", "cvar:0.5", "user:NAME") or a ramu_ref.Distortion, recorded as its spec.
     risk_reward: str = "wang:0.75"
     risk_cost: str = "wang:0.75"
     eps: float = 0.1
@@ -126,6 +165,12 @@ class RunConfig:
     episode_steps: int = envs.EPISODE_STEPS  # truncate episodes earlier (time limit, not terminal)
     tensorboard: bool = False  # also write the CSV logs as TensorBoard events (deep/board.py)
 
+    def __post_init__(self) -> None:
+        for name in ("risk_reward", "risk_cost"):
+            value = getattr(self, name)
+            if isinstance(value, ramu_ref.Distortion):
+                object.__setattr__(self, name, distortion_spec(value))
+
     @property
     def algorithm(self) -> Algorithm:
         return ALGORITHMS[self.algo]
@@ -139,7 +184,9 @@ class RunConfig:
             raise ValueError(f"unknown algo {self.algo!r}; choose from {', '.join(ALGOS)}")
         for name in ("risk_reward", "risk_cost"):
             try:
-                ramu_ref.parse_distortion(getattr(self, name))
+                distortion = resolve_distortion(getattr(self, name))
+                if self.algorithm.risk:
+                    distortion.require_concave("RAMU's risk measure (Theorem 1)")
             except ValueError as e:
                 raise ValueError(f"--{name.replace('_', '-')}: {e}") from None
         if not 0.0 <= self.eps < 0.5:

@@ -23,7 +23,7 @@ import torch
 
 import ramu_ref
 from deep import crpo, mpo
-from deep.config import Hyperparameters
+from deep.config import Hyperparameters, resolve_distortion
 from deep.networks import Critics, GaussianPolicy
 from deep.replay import Batch
 from deep.targets import perturbation_factors, perturbed_next_states, risk_targets
@@ -65,7 +65,7 @@ def target_spec(
     """The TargetSpec of an algorithm name: "ramu", "ramu-expectation", "safe" or "mpo"."""
     if algo == "ramu":
         return TargetSpec(
-            samples, eps, ramu_ref.parse_distortion(risk_reward), ramu_ref.parse_distortion(risk_cost), True, budget
+            samples, eps, resolve_distortion(risk_reward), resolve_distortion(risk_cost), True, budget
         )
     if algo == "ramu-expectation":
         return TargetSpec(samples, eps, ramu_ref.expectation(), ramu_ref.expectation(), True, budget)

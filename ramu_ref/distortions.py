@@ -110,7 +110,13 @@ def distortion(g: Callable[[np.ndarray], np.ndarray], name: str, atol: float = 1
         raise ValueError(f"g must be callable, got {type(g).__name__}")
     if not isinstance(name, str) or not name:
         raise ValueError("name must be a non-empty string")
-    vals = np.asarray(g(_CHECK_GRID), dtype=np.float64)
+    try:
+        vals = np.asarray(g(_CHECK_GRID.copy()), dtype=np.float64)
+    except (ValueError, TypeError) as e:  # e.g. "truth value of an array ... is ambiguous" from an `if`
+        raise ValueError(
+            f"g must be vectorized: it is called once on a numpy array of u values and raised "
+            f"{type(e).__name__}: {e} (write it with numpy operations, e.g. np.where instead of if)"
+        ) from None
     if vals.shape != _CHECK_GRID.shape:
         raise ValueError(f"g must be vectorized (array in, same-shape array out); got shape {vals.shape}")
     if not np.all(np.isfinite(vals)):
