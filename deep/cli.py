@@ -22,7 +22,7 @@ from deep.config import (
     check_stackable,
 )
 from deep.io import ERROR_FILE
-from deep.process import keep_freed_memory
+from deep.process import default_threads, keep_freed_memory
 
 
 def _default(name: str) -> str:
@@ -190,6 +190,12 @@ def main(argv: list[str] | None = None) -> int:
                 config.validate()
             check_stackable(configs)
             keep_freed_memory()
+            if configs[0].threads is None:  # a sweep worker's threads come from its study instead
+                import torch
+
+                threads, why = default_threads()
+                torch.set_num_threads(threads)
+                print(f"ramu: {threads} torch thread(s): {why} (--threads N overrides)", file=sys.stderr)
             run = train(configs, run_dirs, resume=resume, progress=not args.no_progress)
             for k, d in enumerate(run_dirs):
                 print(f"run {'FAILED' if k in run.failures else 'written'}: {d}")

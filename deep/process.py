@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import os
 import sys
+import time
 
 
 def keep_freed_memory() -> bool:
@@ -31,3 +33,43 @@ def keep_freed_memory() -> bool:
         return False
     m_trim_threshold, m_mmap_max = -1, -4  # <malloc.h>
     return bool(mallopt(m_mmap_max, 0)) and bool(mallopt(m_trim_threshold, 2**30))
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask, e.g. under taskset or a container's cpuset)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def parse_proc_stat(text: str) -> tuple[int, int]:
+    """(busy, total) jiffies of the aggregate "cpu" line of /proc/stat (idle and iowait count as idle)."""
+    values = [int(v) for v in text.splitlines()[0].split()[1:]]
+    idle = values[3] + (values[4] if len(values) > 4 else 0)
+    total = sum(values[:8])  # user nice system idle iowait irq softirq steal (guest time is inside user)
+    return total - idle, total
+
+
+def busy_cpus(seconds: float = 0.25) -> float:
+    """How many CPUs other processes keep busy, sampled from /proc/stat over ``seconds`` (0 where
+    there is no /proc/stat)."""
+    try:
+        with open("/proc/stat") as f:
+            busy0, total0 = parse_proc_stat(f.read())
+        time.sleep(seconds)
+        with open("/proc/stat") as f:
+            busy1, total1 = parse_proc_stat(f.read())
+    except OSError:
+        return 0.0
+    return (busy1 - busy0) / max(total1 - total0, 1) * (os.cpu_count() or 1)
+
+
+def threads_for(usable: int, busy: float) -> int:
+    """Torch threads for one process: the usable CPUs that other work does not already keep busy, at
+    least one. Threads beyond the idle cores spin against the other processes: measured 1.67 against
+    29.4 updates/s for the README's job beside one busy job on 2 cores (benchmarks/README.md)."""
+    return max(1, min(usable, usable - round(busy)))
+
+
+def default_threads() -> tuple[int, str]:
+    """(threads, why) for a process that was given no thread count."""
+    usable, busy = usable_cpus(), busy_cpus()
+    return threads_for(usable, busy), f"{usable} usable CPU(s), {busy:.1f} kept busy by other processes"

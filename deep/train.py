@@ -195,7 +195,8 @@ class Run:
         length = cfg.initial_steps - self.step if initial else cfg.block
         return min(length, cfg.steps - self.step), initial
 
-    def run_block(self, on_step: Callable | None) -> list[tuple[list, dict] | None]:
+    def run_block(self, on_step: Callable | None, on_update: Callable[[int, int], None] | None = None
+                  ) -> list[tuple[list, dict] | None]:  # fmt: skip
         """Collect one block (all members in lockstep), merge normalisers, fill the buffers, then one
         stacked update per collected step. Returns per member (finished episodes, blocks.csv row), or
         None for a member that failed before this block. The rates in the row are per run: the
@@ -219,7 +220,9 @@ class Run:
                                     self.return_stats[k].std(self.hp.return_std_floor), member=k)  # fmt: skip
         updates = 0 if initial else length
         start = time.perf_counter()
-        for _ in range(updates):
+        for i in range(updates):
+            if on_update is not None:
+                on_update(i, updates)
             learner.update([b.sample(self.hp.batch_size, g) for b, g in zip(self.buffers, learner.generators)])
             extension.after_update(self)
         metrics = learner.pop_metrics() if updates else [{} for _ in self.configs]
@@ -308,13 +311,14 @@ def config_record(config: RunConfig, run_dir: Path, seeds: Sequence[int], resume
     """config.json: the RunConfig, the stack, the machine, the code's commit and, for every resume, when,
     from which step, to which length, by which commit."""
     previous = json.loads((Path(run_dir) / "config.json").read_text()) if resumed_from is not None else {}
+    machine = {**hardware.describe(config.device), "torch_threads": torch.get_num_threads()}
     history = list(previous.get("resume_history", []))
     if resumed_from is not None:
         history.append({"time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "from_step": resumed_from,
                         "previous_steps": previous.get("steps"), "steps": config.steps, "commit": rundir.source_commit(),
-                        "hardware": hardware.describe(config.device)})  # fmt: skip
+                        "hardware": machine})  # fmt: skip
     return {**config.record(), "stacked_seeds": list(seeds), "commit": previous.get("commit", rundir.source_commit()),
-            "hardware": previous.get("hardware", hardware.describe(config.device)), "resume_history": history}  # fmt: skip
+            "hardware": previous.get("hardware", machine), "resume_history": history}  # fmt: skip
 
 
 def train(
@@ -395,6 +399,11 @@ def _train(configs: list[RunConfig], run_dirs: list[Path], states: list[dict] | 
     postfix: dict[str, str] = {} if len(configs) == 1 else {"runs": str(len(configs))}
     reported: set[int] = set()
 
+    def on_update(done: int, updates: int) -> None:  # the bar counts steps: say that updates run too
+        if done % 50 == 0:
+            postfix["updating"] = f"{done}/{updates}"
+            bar.set_postfix(postfix)
+
     def on_step(episode) -> None:
         bar.update(1)
         if episode is not None:
@@ -403,7 +412,8 @@ def _train(configs: list[RunConfig], run_dirs: list[Path], states: list[dict] | 
 
     try:
         while run.step < total and run.active:
-            results = run.run_block(on_step)
+            results = run.run_block(on_step, on_update if progress else None)
+            postfix.pop("updating", None)
             wall = time.time() - started
             for k, result in enumerate(results):
                 if result is None:
