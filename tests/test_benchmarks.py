@@ -22,6 +22,9 @@ ROOT = Path(__file__).resolve().parents[1]
         ("envs.py", ["--repeats", "1", "--tasks", "cartpole_swingup"], ["cartpole_swingup", "cached perturbation switch"]),
         ("stacking.py", ["--members", "1", "2", "--steps", "300", "--initial-steps", "100", "--block", "100", "--quick"], ["K = 1", "K = 2", "RSS"]),
         ("learner.py", ["--repeats", "1", "--updates", "2", "--steps", "100"], ["ramu fp32 pessimistic updates/s", "ramu bf16 pessimistic updates/s", "collect steps/s"]),
+        ("gpu_check.py", ["--device", "cpu", "--quick"], ["parity fp32: PASS", "parity bf16: PASS", "no host sync per update: n/a on cpu",
+                                                          "throughput K=1: figure", "throughput target:", "train/kill/resume/evaluate: PASS",
+                                                          "no step failed"]),
     ],
 )
 def test_benchmark_script_runs(script, args, expected):

@@ -1,0 +1,367 @@
+"""One command that checks the learner on a (lent, scarce) GPU and prints a report.
+
+    .venv/bin/python benchmarks/gpu_check.py [--device cuda] [--quick]
+
+Steps, in order, each printing one result line (PASS / FAIL / n/a / a figure), then a summary table:
+(a) parity: one update's critic targets, solved log temperatures and critic / policy gradients on
+    the device against the same pure update (deep/update.py) on the CPU, from identical networks,
+    batch and noise, in fp32 and in bf16 (bf16 against the CPU's bf16); on the CPU as the device it
+    compares the CPU with itself through a copy of the networks.
+(b) no host sync per update: a few compiled (CUDA-graph) updates of the K = 5 learner, after its
+    warm-up, under ``torch.cuda.set_sync_debug_mode("error")``; n/a on cpu.
+(c) throughput: aggregate updates/s (K x per-member) for K = 1, 5, 10 stacked seeds, bf16 +
+    compile on CUDA at the paper's shapes (benchmarks/learner.py's defaults); fp32 eager on CPU
+    (``--quick``: K = 1, 2 and 2 updates); the hours of updates of 5 seeds x 1e6 steps; the target.
+(d) train / kill / resume / evaluate a tiny cartpole_swingup run on the device: the resumed run's
+    final parameters against an uninterrupted run's, then 2 test environments x 1 episode.
+A step that raises prints FAIL with the one-line reason and the others still run; the exit status
+is 1 if any step failed. On one GPU it takes ~5 minutes (3 compiled learners at ~1 min each).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import csv
+import dataclasses
+import math
+import statistics
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import torch
+import torch.utils._pytree as pytree
+from learner import filled_buffer, make_learner, update, updates_per_second
+
+from deep import hardware
+from deep.config import EvalSettings, Hyperparameters, RunConfig
+from deep.evaluate import evaluate
+from deep.learner import Learner
+from deep.process import keep_freed_memory
+from deep.train import train
+from deep.update import critic_targets, losses, sample_noise, target_spec
+
+OBS_DIM, ACTION_DIM = 24, 6  # walker_walk, as benchmarks/learner.py
+TARGET_UPDATES_PER_S, TARGET_MEMBERS = 700.0, 5  # >= 700 aggregate updates/s at K = 5 on one H100
+PLAN_SEEDS, PLAN_STEPS = 5, 1_000_000  # the paper's 5 seeds x 1e6 steps (1 update per step)
+KILL_STEP = 150  # a checkpoint (every block of 50 steps) with updates behind it and one block ahead
+
+
+@dataclasses.dataclass(frozen=True)
+class Bound:
+    """A limit on one measure of the difference: "rel" (||a - b|| / ||a||) or "abs" (max |a - b|)."""
+
+    measure: str
+    limit: float
+
+
+# fp32: float reassociation across backends, held to the eager-vs-compiled tolerance of
+# tests/test_deep_train.py (test_compiled_update_equals_the_eager_update: rtol 1e-4, atol 1e-5; log
+# temperatures ~1, so atol 1e-4 there). bf16: tests/test_deep_precision.py's bounds of bf16 against
+# fp32 (test_bf16_agrees_with_float32_on_fixed_inputs): targets rel < 0.02, log temperatures abs < 0.01,
+# gradient cosine > 0.9995 (critics) / 0.998 (policy), i.e. rel < sqrt(2 (1 - cosine)) = 0.032 / 0.063
+# for vectors of equal norm. Two bf16 implementations differ by no more than each differs from fp32.
+PARITY_BOUNDS = {
+    "fp32": {"critic targets": Bound("rel", 1e-4), "log temperatures": Bound("abs", 1e-4),
+             "critic gradients": Bound("rel", 1e-4), "policy gradients": Bound("rel", 1e-4)},
+    "bf16": {"critic targets": Bound("rel", 0.02), "log temperatures": Bound("abs", 0.01),
+             "critic gradients": Bound("rel", 0.032), "policy gradients": Bound("rel", 0.063)},
+}  # fmt: skip
+# Resumed against uninterrupted run on CUDA, where kernels need not be bitwise deterministic: the
+# same eager-vs-compiled tolerance, elementwise (on CPU the check is exact).
+RESUME_RTOL, RESUME_ATOL = 1e-4, 1e-5
+
+
+@dataclasses.dataclass(frozen=True)
+class Result:
+    step: str
+    status: str  # PASS, FAIL, n/a, or a figure's kind ("figure", "met", "not met")
+    detail: str
+
+    def line(self) -> str:
+        return f"{self.step}: {self.status} {self.detail}".rstrip()
+
+
+# --- pure helpers ------------------------------------------------------------------------------------
+def difference(reference: torch.Tensor, got: torch.Tensor) -> dict[str, float]:
+    """{"abs": max |a - b|, "rel": ||a - b|| / ||a|| (0 where both are 0)}, in float64."""
+    a, b = reference.detach().double().cpu(), got.detach().double().cpu()
+    if a.shape != b.shape:
+        raise ValueError(f"shapes differ: {tuple(a.shape)} vs {tuple(b.shape)}")
+    diff = a - b
+    norm = a.norm().item()
+    rel = diff.norm().item() / norm if norm > 0 else (0.0 if diff.norm().item() == 0 else math.inf)
+    return {"abs": diff.abs().max().item() if diff.numel() else 0.0, "rel": rel}
+
+
+def within(measured: dict[str, float], bound: Bound) -> bool:
+    """Whether ``measured`` (``difference``'s dict) meets ``bound``; NaN never does."""
+    return measured[bound.measure] <= bound.limit
+
+
+def compare_outputs(reference: dict, got: dict, bounds: dict[str, Bound]) -> tuple[bool, str]:
+    """(all within their bounds, one line: per quantity its max abs and rel difference and bound)."""
+    parts, passed = [], True
+    for name, bound in bounds.items():
+        measured = difference(reference[name], got[name])
+        ok = within(measured, bound)
+        passed &= ok
+        parts.append(f"{name} abs {measured['abs']:.2e} rel {measured['rel']:.2e} "
+                     f"({bound.measure} <= {bound.limit:g}{'' if ok else ' EXCEEDED'})")  # fmt: skip
+    return passed, "; ".join(parts)
+
+
+def hours_for(aggregate_updates_per_s: float, seeds: int = PLAN_SEEDS, steps: int = PLAN_STEPS) -> float:
+    """Hours of updates for ``seeds`` x ``steps`` (one update per step) at an aggregate rate."""
+    return seeds * steps / aggregate_updates_per_s / 3600
+
+
+def max_difference(expected: dict[str, torch.Tensor], got: dict[str, torch.Tensor]) -> float:
+    """Largest |a - b| over the tensors of two equally keyed dicts."""
+    if expected.keys() != got.keys():
+        raise ValueError(f"different tensors: {sorted(expected.keys() ^ got.keys())}")
+    return max((expected[k].double() - got[k].double()).abs().max().item() for k in expected)
+
+
+def one_line(error: BaseException) -> str:
+    text = str(error).strip()
+    return f"{type(error).__name__}: {text.splitlines()[0] if text else ''}"[:400]
+
+
+def summary_table(results: Sequence[Result]) -> str:
+    width = max(len(r.step) for r in results)
+    rows = [f"  {'step':{width}s}  {'result':8s}  detail"]
+    rows += [f"  {r.step:{width}s}  {r.status:8s}  {r.detail}" for r in results]
+    return "\n".join(rows)
+
+
+# --- the steps -----------------------------------------------------------------------------------------
+def parity_hyperparameters(quick: bool) -> Hyperparameters:
+    """The paper's shapes, or tiny ones for CI (the CPU-with-itself comparison only proves the path runs)."""
+    return Hyperparameters(hidden=32, batch_size=32, action_samples=8) if quick else Hyperparameters()
+
+
+def update_outputs(nets, state, batch, noise, spec, hp: Hyperparameters) -> dict[str, torch.Tensor]:
+    """What one update computes before the optimizer step: critic targets, solved log temperatures,
+    gradients of the loss w.r.t. the critics and the policy (flattened)."""
+    targets = critic_targets(nets, state, batch, noise, hp)[0]
+    loss, log_temperatures, _ = losses(nets, state, batch, noise, spec, hp)
+    critics, policy = list(nets.critics.parameters()), list(nets.policy.parameters())
+    grads = torch.autograd.grad(loss, critics + policy)
+    flat = lambda gs: torch.cat([g.flatten() for g in gs])  # noqa: E731
+    return {"critic targets": targets, "log temperatures": log_temperatures.detach(),
+            "critic gradients": flat(grads[: len(critics)]), "policy gradients": flat(grads[len(critics) :])}  # fmt: skip
+
+
+def on_device(tree, device: str):
+    """A copy of ``tree`` (tensors, modules, NamedTuples of them) on ``device``."""
+    if isinstance(tree, torch.nn.Module):
+        return copy.deepcopy(tree).to(device)
+    if isinstance(tree, tuple) and hasattr(tree, "_fields") and all(isinstance(m, torch.nn.Module) for m in tree):
+        return type(tree)(*(on_device(m, device) for m in tree))
+    return pytree.tree_map(lambda t: t.detach().to(device, copy=True), tree)
+
+
+def check_parity(device: str, quick: bool) -> list[Result]:
+    hp32 = parity_hyperparameters(quick)
+    reference = Learner(OBS_DIM, ACTION_DIM, target_spec("ramu"), hp32, "cpu", seeds=0)
+    buffer = filled_buffer(OBS_DIM, ACTION_DIM, torch.device("cpu"), rows=2_000)
+    for _ in range(3 if quick else 10):  # trained a little: values and gradients not those of the initialisation
+        update(reference, [buffer])
+    batch = buffer.sample(hp32.batch_size, torch.Generator().manual_seed(1))
+    noise = sample_noise(reference.spec, hp32, OBS_DIM, ACTION_DIM, torch.Generator().manual_seed(5))
+    cpu_inputs = (reference.nets, reference.state(), batch, noise)
+    device_inputs = tuple(on_device(x, device) for x in cpu_inputs)
+    results = []
+    for precision, bounds in PARITY_BOUNDS.items():
+        hp = dataclasses.replace(hp32, precision=precision)
+        expected = update_outputs(*cpu_inputs, reference.spec, hp)
+        got = update_outputs(*device_inputs, reference.spec, hp)
+        passed, detail = compare_outputs(expected, got, bounds)
+        results.append(Result(f"parity {precision}", "PASS" if passed else "FAIL", f"({device} vs cpu) {detail}"))
+    return results
+
+
+class Learners:
+    """The throughput learners by K, built once (the compile is the expensive part) and shared by steps."""
+
+    def __init__(self, device: str) -> None:
+        self.device, self.cuda = device, device.startswith("cuda")
+        self.hp = Hyperparameters(precision="bf16" if self.cuda else "fp32")
+        self.built: dict[int, tuple] = {}
+
+    def get(self, k: int) -> tuple:
+        """(learner, buffers, warm-up seconds) of K = ``k`` members."""
+        if k not in self.built:
+            self.built[k] = make_learner("ramu", self.device, self.cuda, self.hp, members=k)
+        return self.built[k]
+
+    def release(self, k: int) -> None:
+        self.built.pop(k, None)
+
+
+def check_no_sync(learners: Learners, updates: int = 5) -> list[Result]:
+    if not learners.cuda:
+        return [Result("no host sync per update", "n/a on cpu", "")]
+    learner, buffers, _ = learners.get(TARGET_MEMBERS)
+    for _ in range(2):  # beyond make_learner's 3: CUDA-graph trees record on a later call than the first
+        update(learner, buffers)
+    torch.cuda.synchronize()
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        for _ in range(updates):
+            update(learner, buffers)
+    except RuntimeError as e:
+        learners.release(TARGET_MEMBERS)  # interrupted mid-update: the throughput step builds a fresh one
+        return [Result("no host sync per update", "FAIL", f"K = {learner.k}, compiled: {one_line(e)}")]
+    finally:
+        torch.cuda.set_sync_debug_mode(0)
+    torch.cuda.synchronize()
+    learner.pop_metrics()
+    return [Result("no host sync per update", "PASS", f"{updates} compiled updates of K = {learner.k} under "
+                   "set_sync_debug_mode('error')")]  # fmt: skip
+
+
+def throughput_plan(cuda: bool, quick: bool) -> tuple[tuple[int, ...], int, int]:
+    """(K values, updates per measurement, repeats)."""
+    if quick:
+        return (1, 2), 2, 1
+    return ((1, 5, 10), 100, 3) if cuda else ((1, 5, 10), 10, 1)
+
+
+def check_throughput(learners: Learners, k: int, quick: bool, rates: dict[int, float]) -> list[Result]:
+    """Aggregate updates/s of the K = ``k`` learner (median of the plan's repeats), kept in ``rates``."""
+    _, updates, repeats = throughput_plan(learners.cuda, quick)
+    learner, buffers, warmup = learners.get(k)
+    rates[k] = statistics.median(updates_per_second(learner, buffers, updates)[0] for _ in range(repeats))
+    if k != TARGET_MEMBERS:
+        learners.release(k)  # frees the device memory of the larger stacks
+    mode = "bf16 compiled" if learners.cuda else "fp32 eager"
+    return [Result(f"throughput K={k}", "figure", f"{rates[k]:.1f} aggregate updates/s ({mode}, {rates[k] / k:.1f} "
+                   f"per member, {updates} updates x {repeats}; warm-up {warmup:.0f} s)")]  # fmt: skip
+
+
+def check_target(rates: dict[int, float], device_name: str) -> list[Result]:
+    """The hours of the plan at the K = 5 figure (else the largest K measured) and the H100 target."""
+    if not rates:
+        raise ValueError("no throughput figure was measured")
+    basis = TARGET_MEMBERS if TARGET_MEMBERS in rates else max(rates)
+    met = rates.get(TARGET_MEMBERS, 0.0) >= TARGET_UPDATES_PER_S
+    return [Result("throughput target", "met" if met else "not met",
+                   f"{PLAN_SEEDS} seeds x {PLAN_STEPS:,} steps: {hours_for(rates[basis]):.1f} h of updates at the "
+                   f"K = {basis} figure; target >= {TARGET_UPDATES_PER_S:.0f} aggregate updates/s at K = "
+                   f"{TARGET_MEMBERS} on one H100 ({device_name} here)")]  # fmt: skip
+
+
+def tiny_run(device: str) -> RunConfig:
+    return RunConfig("cartpole_swingup", algo="ramu", steps=200, initial_steps=100, block=50, checkpoint_every=50,
+                     episode_steps=50, hidden=32, batch_size=32, action_samples=8, seed=3, device=device,
+                     threads=1)  # fmt: skip  # tiny networks: a second thread only adds hand-offs
+
+
+class Killed(Exception):
+    """Raised from ``on_block``: the run dies after a checkpoint, as a killed process would."""
+
+
+def kill_at(step: int) -> None:
+    if step == KILL_STEP:
+        raise Killed
+
+
+def learner_parameters(learner: Learner) -> dict[str, torch.Tensor]:
+    """Host copies of every stacked parameter (online and target networks) and the duals."""
+    tensors = {name: t.detach() for name, t in learner.params.items()}
+    return {name: t.cpu().clone() for name, t in {**tensors, "log_alphas": learner.log_alphas.detach()}.items()}
+
+
+def check_resume(device: str, workdir: Path) -> list[Result]:
+    config = tiny_run(device)
+    full = train(config, workdir / "full", progress=False)
+    try:
+        train(config, workdir / "killed", on_block=kill_at, progress=False)
+        raise RuntimeError(f"the run was not killed at step {KILL_STEP}")
+    except Killed:
+        pass
+    resumed = train(config, workdir / "killed", resume=True, progress=False)
+    expected, got = learner_parameters(full.learner), learner_parameters(resumed.learner)
+    worst = max_difference(expected, got)
+    exact = all(torch.equal(expected[k], got[k]) for k in expected)
+    if device.startswith("cuda"):
+        resume_ok = all(torch.allclose(got[k], expected[k], rtol=RESUME_RTOL, atol=RESUME_ATOL) for k in expected)
+        bitwise = "bitwise equal" if exact else "not bitwise equal: CUDA kernels need not be deterministic"
+        how = f"max |resumed - uninterrupted| {worst:.2e} ({bitwise}; bound rtol {RESUME_RTOL:g} atol {RESUME_ATOL:g})"
+    else:
+        resume_ok = exact
+        how = f"resumed parameters {'bitwise equal to' if exact else 'differ from'} the uninterrupted run's (max {worst:.2e})"
+    csv_path = evaluate(workdir / "killed", EvalSettings(episodes=1, grid=2, max_steps=config.episode_steps),
+                        progress=False)  # fmt: skip
+    rows = list(csv.DictReader(open(csv_path)))
+    evaluated = len(rows) == 2 and all(math.isfinite(float(r["reward"])) for r in rows)
+    passed = resume_ok and evaluated and resumed.step == config.steps
+    rewards = ", ".join(f"{float(r['reward']):.1f}" for r in rows)
+    detail = (f"{config.task} {config.steps} steps on {device}, killed at {KILL_STEP} and resumed; {how}; "
+              f"evaluated {len(rows)} test envs x 1 episode (rewards {rewards})")
+    return [Result("train/kill/resume/evaluate", "PASS" if passed else "FAIL", detail)]
+
+
+# --- the shell -----------------------------------------------------------------------------------------
+def run_step(name: str, check: Callable[[], list[Result]]) -> list[Result]:
+    """The step's results, printed, each with the step's seconds; FAIL with the one-line reason if it raised."""
+    start = time.perf_counter()
+    try:
+        results = check()
+    except Exception as e:  # a failing step must not stop the others
+        results = [Result(name, "FAIL", one_line(e))]
+    seconds = time.perf_counter() - start
+    results = [dataclasses.replace(r, detail=f"{r.detail} [{seconds:.0f} s]".lstrip()) for r in results]
+    for result in results:
+        print(result.line(), flush=True)
+    return results
+
+
+def device_name(device: str) -> str:
+    if not device.startswith("cuda"):
+        return "cpu"
+    return torch.cuda.get_device_name(device) if torch.cuda.is_available() else "no CUDA device visible to torch"
+
+
+def header(device: str) -> str:
+    machine = hardware.describe(device)
+    name = device_name(device)
+    flags = ", ".join(machine["cpu_flags"]) or "none of " + ", ".join(hardware.SHOWN_FLAGS)
+    return (f"device {device} ({name}); CPU {machine['cpu']} ({torch.get_num_threads()} thread(s); flags: {flags}); "
+            f"torch {torch.__version__}; bf16 native on {device}: {machine['bf16_native']}")  # fmt: skip
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--quick", action="store_true", help="smallest sizes, 1 thread (CI: proves the script runs)")
+    parser.add_argument("--threads", type=int, help="CPU threads (default: torch's; 1 with --quick)")
+    args = parser.parse_args()
+    keep_freed_memory()
+    threads = args.threads if args.threads is not None else (1 if args.quick else None)
+    if threads is not None:  # on a shared CPU, 2 threads of tiny work spin against the other jobs
+        torch.set_num_threads(threads)
+    print(header(args.device), flush=True)
+    learners = Learners(args.device)
+    results = run_step("parity", lambda: check_parity(args.device, args.quick))
+    results += run_step("no host sync per update", lambda: check_no_sync(learners))
+    rates: dict[int, float] = {}
+    for k in throughput_plan(learners.cuda, args.quick)[0]:
+        results += run_step(f"throughput K={k}", lambda k=k: check_throughput(learners, k, args.quick, rates))
+    results += run_step("throughput target", lambda: check_target(rates, device_name(args.device)))
+    learners.built.clear()
+    with tempfile.TemporaryDirectory() as tmp:
+        results += run_step("train/kill/resume/evaluate", lambda: check_resume(args.device, Path(tmp)))
+    print("summary:\n" + summary_table(results))
+    failed = [r.step for r in results if r.status == "FAIL"]
+    print(f"{len(failed)} step(s) failed: {', '.join(failed)}" if failed else "no step failed")
+    sys.exit(1 if failed else 0)
+
+
+if __name__ == "__main__":
+    main()
