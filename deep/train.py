@@ -347,6 +347,7 @@ def train(
         raise ValueError(f"need one run directory per run, got {len(run_dirs)} for {len(configs)} runs")
     for c in configs:
         c.validate()
+    check_stackable(configs)  # before any directory is created or locked
     if not resume and not overwrite:
         for d in run_dirs:
             rundir.require_new(d, "run directory")
