@@ -238,18 +238,20 @@ def test_a_sweep_killed_at_random_moments_ends_as_an_uninterrupted_one(tmp_path)
         "hidden = 8\nbatch_size = 8\naction_samples = 2\n[evaluate]\nepisodes = 1\ngrid = 2\nmax_steps = 20\n"
     )
     command = lambda out: [sys.executable, "-m", "deep.sweep", str(study), "--out", str(out), "--no-progress"]  # noqa: E731
+    start = time.monotonic()
     subprocess.run(command(tmp_path / "clean"), check=True, capture_output=True, timeout=600)
+    whole = time.monotonic() - start  # kill windows scale with this machine's speed
     rng, out, kills = random.Random(0), tmp_path / "killed", 0
     while True:
         sweep = subprocess.Popen(command(out), start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
-            code = sweep.wait(timeout=rng.uniform(4.0, 12.0) if kills < 3 else 600)
+            code = sweep.wait(timeout=rng.uniform(0.2, 0.8) * whole if kills < 3 else 600)
             break
         except subprocess.TimeoutExpired:
             os.killpg(sweep.pid, signal.SIGKILL)
             sweep.wait()
             kills += 1
-    assert code == 0 and kills >= 1  # the first window is shorter than the whole sweep; up to 3 kills
+    assert code == 0 and kills >= 1  # the first window is shorter than a whole sweep; up to 3 kills
     assert comparable_files(out) == comparable_files(tmp_path / "clean")
 
 
