@@ -93,11 +93,22 @@ def atomic_csv(path: Path, header: Sequence[str], rows: Iterable[Sequence]) -> N
 
 class CsvLog:
     """Append-only CSV, flushed after every row. ``truncate_to`` restores the size recorded in a
-    checkpoint, dropping rows a killed run wrote after it."""
+    checkpoint, dropping rows a killed run wrote after it.
+
+    A file that exists keeps its own header: a run resumed by a newer version that logs more columns
+    goes on with the columns it has (rows are written by name), so its file stays one table. A file
+    with a column ``header`` does not have is refused."""
 
     def __init__(self, path: Path, header: Sequence[str]) -> None:
         self.path, self.header = Path(path), list(header)
         new = not self.path.exists() or self.path.stat().st_size == 0
+        if not new:
+            with open(self.path, newline="") as f:
+                existing = next(csv.reader(f), [])
+            unknown = [c for c in existing if c not in self.header]
+            if unknown:
+                raise ValueError(f"{self.path} has columns this version does not write ({', '.join(unknown)})")
+            self.header = existing
         self.file = open(self.path, "a", newline="")
         self.writer = csv.writer(self.file)
         if new:

@@ -1,13 +1,17 @@
-"""Process-wide settings, applied once at the process entry points (``ramu`` CLI, sweep workers,
-benchmarks) rather than by the library objects they serve."""
+"""The process and its machine: process-wide settings, applied once at the entry points (``ramu``
+CLI, sweep workers, benchmarks) rather than by the library objects they serve; the CPUs it may use
+and how busy they are; what a block of training costs it besides the work (``BlockMeter``)."""
 
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import gc
 import os
+import resource
 import sys
 import time
+from typing import NamedTuple
 
 
 def keep_freed_memory() -> bool:
@@ -40,26 +44,39 @@ def usable_cpus() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
-def parse_proc_stat(text: str) -> tuple[int, int]:
-    """(busy, total) jiffies of the aggregate "cpu" line of /proc/stat (idle and iowait count as idle)."""
+class CpuTimes(NamedTuple):
+    """Jiffies of the aggregate "cpu" line of /proc/stat: busy (not idle or iowait), stolen by the
+    hypervisor (time it ran other guests while this machine wanted the CPU), and in all."""
+
+    busy: int
+    steal: int
+    total: int
+
+
+def parse_proc_stat(text: str) -> CpuTimes:
+    """The aggregate "cpu" line of /proc/stat's text (idle and iowait count as idle)."""
     values = [int(v) for v in text.splitlines()[0].split()[1:]]
     idle = values[3] + (values[4] if len(values) > 4 else 0)
     total = sum(values[:8])  # user nice system idle iowait irq softirq steal (guest time is inside user)
-    return total - idle, total
+    return CpuTimes(total - idle, values[7] if len(values) > 7 else 0, total)
+
+
+def cpu_times() -> CpuTimes:
+    """The machine's CpuTimes now (all zero where there is no /proc/stat)."""
+    try:
+        with open("/proc/stat") as f:
+            return parse_proc_stat(f.read())
+    except OSError:
+        return CpuTimes(0, 0, 0)
 
 
 def busy_cpus(seconds: float = 0.25) -> float:
     """How many CPUs other processes keep busy, sampled from /proc/stat over ``seconds`` (0 where
     there is no /proc/stat)."""
-    try:
-        with open("/proc/stat") as f:
-            busy0, total0 = parse_proc_stat(f.read())
-        time.sleep(seconds)
-        with open("/proc/stat") as f:
-            busy1, total1 = parse_proc_stat(f.read())
-    except OSError:
-        return 0.0
-    return (busy1 - busy0) / max(total1 - total0, 1) * (os.cpu_count() or 1)
+    before = cpu_times()
+    time.sleep(seconds)
+    after = cpu_times()
+    return (after.busy - before.busy) / max(after.total - before.total, 1) * (os.cpu_count() or 1)
 
 
 def threads_for(usable: int, busy: float) -> int:
@@ -73,3 +90,52 @@ def default_threads() -> tuple[int, str]:
     """(threads, why) for a process that was given no thread count."""
     usable, busy = usable_cpus(), busy_cpus()
     return threads_for(usable, busy), f"{usable} usable CPU(s), {busy:.1f} kept busy by other processes"
+
+
+def resident_mb() -> float:
+    """This process's resident memory now (/proc/self/statm), or its peak where there is no /proc."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except OSError:
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+class BlockMeter:
+    """What the process did besides the work of a block, measured from ``start()`` to ``read()``:
+    seconds in Python's garbage collector (``gc.callbacks``), minor page faults (getrusage), resident
+    memory at the end, and the share of the machine's CPU time stolen by the hypervisor. These are
+    blocks.csv's process columns: a rate that falls within a run shows there next to its likely
+    causes (collections growing with the heap, the allocator faulting its pages in again, a noisy
+    host). ``close()`` removes the gc hook."""
+
+    FIELDS = ("gc_s", "minor_faults", "rss_mb", "steal_share")
+
+    def __init__(self) -> None:
+        self.gc_seconds, self._gc_began = 0.0, None
+        gc.callbacks.append(self._on_gc)
+        self.start()
+
+    def _on_gc(self, phase: str, info: dict) -> None:
+        if phase == "start":
+            self._gc_began = time.perf_counter()
+        elif self._gc_began is not None:
+            self.gc_seconds += time.perf_counter() - self._gc_began
+            self._gc_began = None
+
+    def start(self) -> None:
+        self._gc0, self._faults0 = self.gc_seconds, resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        self._cpu0 = cpu_times()
+
+    def read(self) -> dict[str, float]:
+        cpu = cpu_times()
+        return {
+            "gc_s": self.gc_seconds - self._gc0,
+            "minor_faults": resource.getrusage(resource.RUSAGE_SELF).ru_minflt - self._faults0,
+            "rss_mb": resident_mb(),
+            "steal_share": (cpu.steal - self._cpu0.steal) / max(cpu.total - self._cpu0.total, 1),
+        }
+
+    def close(self) -> None:
+        if self._on_gc in gc.callbacks:
+            gc.callbacks.remove(self._on_gc)

@@ -46,12 +46,19 @@ from deep.config import PROCESS_FIELDS, Hyperparameters, RunConfig, check_stacka
 from deep.io import ERROR_FILE, CsvLog, atomic_text, write_error
 from deep.learner import Learner
 from deep.normalizer import RunningMeanStd
+from deep.process import BlockMeter
 from deep.replay import ReplayBuffer
 from deep.seeding import stream_seed
 from deep.update import METRICS, TargetSpec, target_spec
 
 EPISODE_FIELDS = ("episode", "step", "reward", "cost", "length", "wall_time")
-BLOCK_FIELDS = ("step", "updates", "collect_steps_per_s", "updates_per_s", *METRICS, "wall_time")
+# blocks.csv's columns that measure the machine and the process rather than the learning (they differ
+# between otherwise identical runs): rates; seconds collecting, updating, and between the previous
+# block's end and this block's start (its log rows, checkpoint, training.png); the BlockMeter's process
+# columns; frames torch.compile has compiled in this process so far (a rise is a recompile).
+MACHINE_FIELDS = ("collect_steps_per_s", "updates_per_s", "collect_s", "update_s", "between_blocks_s",
+                  *BlockMeter.FIELDS, "compiles", "wall_time")  # fmt: skip
+BLOCK_FIELDS = ("step", "updates", *METRICS, *MACHINE_FIELDS)
 
 
 def target_spec_of(config: RunConfig, hp: Hyperparameters) -> TargetSpec:
@@ -235,6 +242,7 @@ class Run:
             row = {
                 "step": self.step, "updates": updates, "collect_steps_per_s": length / max(collect_time, 1e-9),
                 "updates_per_s": updates / update_time if updates else "", **metrics[k],
+                "collect_s": collect_time, "update_s": update_time,
             }  # fmt: skip
             rows.append(None if block is None else (block.episodes, row))
         return rows
@@ -260,6 +268,13 @@ class Run:
 
 
 EXTENSIONS: dict[str, Callable[[Run], Extension]] = {"adv": adversary.AdversarialTraining}
+
+
+def compiled_frames() -> int:
+    """Frames torch.compile has compiled in this process so far (0 if it never ran). Reads Dynamo's
+    counters (not a public API; only ever logged), without importing Dynamo into an eager process."""
+    utils = sys.modules.get("torch._dynamo.utils")
+    return int(utils.counters["frames"]["ok"]) if utils is not None else 0
 
 
 def numpy_rng_state() -> tuple:
@@ -411,9 +426,14 @@ def _train(configs: list[RunConfig], run_dirs: list[Path], states: list[dict] | 
             postfix.update(ep_reward=f"{episode.reward:.1f}", ep_cost=f"{episode.cost:.0f}")
             bar.set_postfix(postfix, refresh=False)
 
+    meter, block_end = BlockMeter(), time.perf_counter()
     try:
         while run.step < total and run.active:
+            between = time.perf_counter() - block_end
+            meter.start()
             results = run.run_block(on_step, on_update if progress else None)
+            block_end = time.perf_counter()
+            process = {**meter.read(), "between_blocks_s": between, "compiles": compiled_frames()}
             postfix.pop("updating", None)
             wall = time.time() - started
             for k, result in enumerate(results):
@@ -428,9 +448,10 @@ def _train(configs: list[RunConfig], run_dirs: list[Path], states: list[dict] | 
                         events[k].add("episode", row)
                 if k in run.failures:  # this block made it non-finite: its rows stay out of the logs
                     continue
-                block_logs[k].write({**block, "wall_time": wall})
+                block = {**block, **process, "wall_time": wall}
+                block_logs[k].write(block)
                 if events is not None:
-                    events[k].add("block", {**block, "wall_time": wall})
+                    events[k].add("block", block)
             for k in set(run.failures) - reported:
                 write_error(run_dirs[k], run.failures[k], step=run.step)
                 reported.add(k)
@@ -455,6 +476,7 @@ def _train(configs: list[RunConfig], run_dirs: list[Path], states: list[dict] | 
             plots[k].update(force=True)
     finally:
         bar.close()
+        meter.close()
         for log in (*episode_logs, *block_logs, *(events or ())):
             log.close()
     return run

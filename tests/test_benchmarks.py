@@ -33,3 +33,29 @@ def test_benchmark_script_runs(script, args, expected):
     assert done.returncode == 0, done.stderr[-2000:]
     for text in expected:
         assert text in done.stdout, (text, done.stdout[-2000:])
+
+
+def test_slowdown_diagnosis_runs_and_summarizes(tmp_path):
+    run = [sys.executable, str(ROOT / "benchmarks" / "slowdown.py")]
+    small = ["--out", str(tmp_path), "--algo", "safe", "--steps", "700", "--initial-steps", "100", "--block", "100",
+             "--episode-steps", "100", "--hidden", "16", "--threads", "1", "--profile-blocks", "3",
+             "--profile-seconds", "1", "--no-progress"]  # fmt: skip
+    done = subprocess.run([*run, *small], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    with open(tmp_path / "diagnostics.csv") as f:
+        assert len(f.read().splitlines()) == 1 + 7  # a row per block (the initial one and 6 of updates)
+    done = subprocess.run([*run, "--summarize", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "update blocks: 6" in done.stdout and "last-3 mean" in done.stdout, done.stdout
+
+
+def test_watch_samples_a_process_until_it_ends(tmp_path):
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(1.5)"])
+    out = tmp_path / "watch.csv"
+    done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "watch.py"), str(sleeper.pid), "--every", "0.2",
+                           "--out", str(out)], capture_output=True, text=True, timeout=60)  # fmt: skip
+    sleeper.wait()
+    assert done.returncode == 0, done.stderr
+    lines = out.read_text().splitlines()
+    assert lines[0].startswith("time,pid,cpu_s") and len(lines) >= 4
+    assert all(line.split(",")[1] == str(sleeper.pid) for line in lines[1:])

@@ -12,7 +12,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from test_deep_train import Killed, final_parameters, rows_without_wall_time
+from test_deep_train import Killed, final_parameters, rows_without_machine_columns
 
 from deep import envs
 from deep.actor import Actor, Collector
@@ -261,7 +261,7 @@ def test_adv_resume_after_kill_matches_uninterrupted_run(tmp_path):
         assert torch.equal(expected[k], got[k]), k
     assert full.extension.mixed.rng.bit_generator.state == resumed.extension.mixed.rng.bit_generator.state
     for log in ("episodes.csv", "blocks.csv"):
-        assert rows_without_wall_time(tmp_path / "full" / log) == rows_without_wall_time(tmp_path / "killed" / log)
+        assert rows_without_machine_columns(tmp_path / "full" / log) == rows_without_machine_columns(tmp_path / "killed" / log)
     # The adversary did learn something (its policy moved away from its initial weights).
     fresh = Run(config, ContextualBandit())
     assert not torch.equal(fresh.extension.adversary.policy.net.output.bias, full.extension.adversary.policy.net.output.bias)

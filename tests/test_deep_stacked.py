@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 import torch
 from test_deep_helpers import ACTION_DIM, OBS_DIM, small_hp
-from test_deep_train import ContextualBandit, Killed, rows_without_wall_time
+from test_deep_train import ContextualBandit, Killed, rows_without_machine_columns
 
 from deep.cli import main, seed_list
 from deep.learner import Learner
@@ -170,8 +170,8 @@ def test_stacked_resume_is_bit_exact_and_a_member_resumes_alone(tmp_path):
         for name in expected:
             assert torch.equal(expected[name], got[name]), name
         for log in ("episodes.csv", "blocks.csv"):
-            assert rows_without_wall_time(tmp_path / "full" / f"seed{configs[k].seed}" / log) == \
-                rows_without_wall_time(killed[k] / log)  # fmt: skip
+            assert rows_without_machine_columns(tmp_path / "full" / f"seed{configs[k].seed}" / log) == \
+                rows_without_machine_columns(killed[k] / log)  # fmt: skip
     # One member of the stack, resumed alone from its (single-run format) checkpoint.
     alone = train(dataclasses.replace(RunConfig.load(killed[1]), steps=400), killed[1], resume=True, progress=False)
     assert alone.step == 400 and alone.learner.k == 1

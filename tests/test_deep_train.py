@@ -15,7 +15,7 @@ import torch
 from deep import cli
 from deep.cli import main
 from deep.config import Hyperparameters
-from deep.train import Run, RunConfig, train
+from deep.train import MACHINE_FIELDS, Run, RunConfig, train
 
 
 class ContextualBandit(gym.Env):
@@ -89,10 +89,10 @@ def final_parameters(run) -> dict[str, torch.Tensor]:
     return out
 
 
-def rows_without_wall_time(path):
+def rows_without_machine_columns(path):
+    """A log's rows without the columns that measure the machine (deep.train.MACHINE_FIELDS)."""
     with open(path) as f:
-        return [{k: v for k, v in r.items() if k not in ("wall_time", "collect_steps_per_s", "updates_per_s")}
-                for r in csv.DictReader(f)]  # fmt: skip
+        return [{k: v for k, v in r.items() if k not in MACHINE_FIELDS} for r in csv.DictReader(f)]
 
 
 @pytest.mark.parametrize(
@@ -121,10 +121,35 @@ def test_resume_after_kill_matches_uninterrupted_run(tmp_path, compile, precisio
     for k in expected:
         assert torch.equal(expected[k], got[k]), k
     for log in ("episodes.csv", "blocks.csv"):
-        assert rows_without_wall_time(tmp_path / "full" / log) == rows_without_wall_time(tmp_path / "killed" / log)
+        assert rows_without_machine_columns(tmp_path / "full" / log) == rows_without_machine_columns(tmp_path / "killed" / log)
     # The run can be extended from its final checkpoint.
     longer = train(dataclasses.replace(config, steps=400), tmp_path / "killed", resume=True, progress=False)
     assert longer.step == 400
+
+
+def test_blocks_csv_times_every_phase_of_a_block(tmp_path):
+    """blocks.csv's machine columns add up: the rates are the counts over the phases' seconds, the time
+    spent after a block (here a 0.2 s on_block) is the next row's between_blocks_s, and the rows' wall
+    times advance by at least the three phases; an eager run compiles nothing."""
+    import time
+
+    config = RunConfig("cartpole_swingup", algo="safe", steps=300, initial_steps=100, block=50,
+                       checkpoint_every=100, seed=0, episode_steps=50, hidden=16, batch_size=16,
+                       action_samples=4, threads=1)  # fmt: skip
+    train(config, tmp_path, on_block=lambda step: time.sleep(0.2), progress=False)
+    with open(tmp_path / "blocks.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert set(MACHINE_FIELDS) <= set(rows[0]) and len(rows) == 5
+    for previous, row in zip(rows, rows[1:]):
+        updates, update_s = int(row["updates"]), float(row["update_s"])
+        assert float(row["updates_per_s"]) == pytest.approx(updates / update_s, rel=1e-9)
+        assert float(row["collect_steps_per_s"]) == pytest.approx(config.block / float(row["collect_s"]), rel=1e-9)
+        assert 0.2 <= float(row["between_blocks_s"]) < 5.0
+        phases = float(row["collect_s"]) + update_s + float(row["between_blocks_s"])
+        assert float(row["wall_time"]) - float(previous["wall_time"]) >= phases - 1e-3
+        assert row["compiles"] == rows[0]["compiles"]
+        assert float(row["rss_mb"]) > 0 and int(row["minor_faults"]) >= 0 and float(row["gc_s"]) >= 0
+        assert 0.0 <= float(row["steal_share"]) <= 1.0
 
 
 def test_cli_train_then_evaluate(tmp_path, capsys):

@@ -21,6 +21,7 @@ from deep import io, rundir
 from deep.cli import main
 from deep.config import RunConfig
 from deep.study import parse_study, tomllib
+from deep.train import MACHINE_FIELDS
 
 TINY = ["--steps", "200", "--episode-steps", "50", "--initial-steps", "100", "--block", "50", "--checkpoint-every",
         "50", "--buffer-size", "200", "--hidden", "8", "--batch-size", "8", "--action-samples", "2", "--threads", "1",
@@ -219,7 +220,7 @@ def comparable_files(out: Path) -> dict[str, object]:
         name = str(path.relative_to(out))
         if path.suffix == ".csv":
             rows = list(csv.DictReader(path.read_text().splitlines()))
-            found[name] = [{k: v for k, v in r.items() if "per_s" not in k and k != "wall_time"} for r in rows]
+            found[name] = [{k: v for k, v in r.items() if k not in MACHINE_FIELDS} for r in rows]
         elif path.name == "policy.pt":
             found[name] = {k: v.tolist() for k, v in torch.load(path, weights_only=True)["policy"].items()}
         elif path.name == "config.json":

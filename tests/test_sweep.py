@@ -27,7 +27,7 @@ from deep.sweep import (
     sweep,
     train_and_evaluate,
 )
-from deep.train import train
+from deep.train import MACHINE_FIELDS, train
 
 # Real training small enough for CI: one checkpoint at 1,000 steps (checkpoints fall on episode ends),
 # then 100 updates of tiny networks; evaluation on 3 test environments x 1 episode of 50 steps.
@@ -211,7 +211,7 @@ def comparable(run_dir: Path) -> dict[str, object]:
         if name.endswith(".csv"):
             rows = list(csv.DictReader(path.read_text().splitlines()))
             files[name] = [
-                {k: v for k, v in r.items() if "per_s" not in k and k != "wall_time"} for r in rows
+                {k: v for k, v in r.items() if k not in MACHINE_FIELDS} for r in rows
             ]
         elif name.endswith(".pt"):
             state = torch.load(path, weights_only=True)
