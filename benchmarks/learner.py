@@ -83,6 +83,37 @@ def updates_per_second(learner: Learner, buffers: list[ReplayBuffer], updates: i
     return learner.k * updates / seconds, (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults) / updates
 
 
+def update_matmul_flops(learner: Learner, buffers: list[ReplayBuffer]) -> int:
+    """FLOPs of the matrix products of one (eager) update, forward and backward, as torch's
+    FlopCounterMode counts them (it counts mm / bmm / addmm / baddbmm; elementwise work is free)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        update(learner, buffers)
+    learner.pop_metrics()
+    return counter.get_total_flops()
+
+
+def gemm_flops_per_second(precision: str, device: str, repeats: int = 20) -> float:
+    """FLOP/s of the update's largest product, the E-step hidden layers' (4, 5120, 256) x (4, 256,
+    256) bmm (4 critics, 256 states x 20 actions), in ``precision``: the matmul speed of the floor."""
+    dtype = torch.bfloat16 if precision == "bf16" else torch.float32
+    a = torch.randn(4, 5120, 256, device=device, dtype=dtype)
+    b = torch.randn(4, 256, 256, device=device, dtype=dtype)
+    for _ in range(3):
+        torch.bmm(a, b)
+    best = float("inf")
+    for _ in range(repeats):
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        start = time.perf_counter()
+        torch.bmm(a, b)
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        best = min(best, time.perf_counter() - start)
+    return 2 * 4 * 5120 * 256 * 256 / best
+
+
 def collection_steps_per_second(task: str, steps: int, members: int = 1) -> tuple[float, float]:
     """(aggregate steps/s of Collector.collect with the Actor over K lockstep envs, steps/s of one
     bare env with a fixed action)."""
@@ -119,6 +150,8 @@ def main() -> None:
     parser.add_argument("--estep-critic", nargs="+", default=["pessimistic"], choices=TWINS)
     parser.add_argument("--compile", action="store_true", help="also time the torch.compile'd updates (--compile)")
     parser.add_argument("--members", type=int, nargs="+", default=[1], help="seeds stacked per learner (K)")
+    parser.add_argument("--floor", action="store_true",
+                        help="also print each update's time as a fraction of its matmul floor (FLOPs / bmm speed)")  # fmt: skip
     args = parser.parse_args()
     keep_freed_memory()
     torch.set_num_threads(args.threads)
@@ -145,6 +178,20 @@ def main() -> None:
                 results.setdefault(label, []).append(collect)
                 results.setdefault("bare env steps/s", []).append(bare)
                 print(f"repeat {r}: {label} {collect:8.0f} on {args.task} (bare env {bare:.0f} steps/s)", flush=True)
+    if args.floor:  # the eager learner of each name carries the same products as its compiled twin
+        speed = {p: gemm_flops_per_second(p, args.device) for p in args.precision}
+        for p, flops in speed.items():
+            print(f"matmul speed {p}: {flops / 1e9:.0f} GFLOP/s ((4, 5120, 256) x (4, 256, 256) bmm, best of 20)")
+        counted = {}
+        for name, (learner, _) in learners.items():
+            eager = name.replace(" compiled", "")
+            if eager not in counted:
+                counted[eager] = update_matmul_flops(*learners[eager])
+            precision = name.split()[1]
+            floor = counted[eager] / speed[precision]  # seconds per update of the K-stack
+            actual = learner.k / statistics.median(results[f"{name} updates/s"])
+            print(f"floor {name}: {counted[eager] / 1e9:.2f} GFLOP per update -> {floor * 1e3:.1f} ms at {precision} "
+                  f"matmul speed; the update takes {actual * 1e3:.1f} ms = {floor / actual:.0%} of it at the floor")  # fmt: skip
     print("summary (median [min, max]):")
     for name, values in results.items():
         print(f"  {name:46s} {statistics.median(values):9.2f}  [{min(values):.2f}, {max(values):.2f}]")

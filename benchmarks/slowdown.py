@@ -2,7 +2,8 @@
 process settings) and after every block appends what could grow with the run to DIR/diagnostics.csv:
 Python objects tracked by the collector and collections per generation, glibc's heap (mallinfo2:
 bytes in use and free, free chunks, arenas), Dynamo's compiled frames and graph breaks, torch's
-threads. blocks.csv beside it has the rates, the phases' seconds, page faults, RSS, gc time and steal
+threads, and the seconds of a fixed reference workload (``Reference``: tells a slower machine from
+a slower run). blocks.csv beside it has the rates, the phases' seconds, page faults, RSS, gc time and steal
 (deep/train.py). ``--profile-blocks`` records py-spy profiles of those blocks' updates (collapsed
 stacks), so a late block can be compared with an early one.
 
@@ -39,7 +40,28 @@ from deep.train import compiled_frames, train
 
 DIAGNOSTIC_FIELDS = ("step", "time", "gc_objects", "gc_collections_0", "gc_collections_1", "gc_collections_2",
                      "heap_mb", "heap_in_use_mb", "heap_free_mb", "heap_free_chunks", "mmapped_mb", "arenas",
-                     "compiled_frames", "graph_breaks", "torch_threads")  # fmt: skip
+                     "compiled_frames", "graph_breaks", "torch_threads", "reference_gemm_s", "reference_copy_s")  # fmt: skip
+
+
+class Reference:
+    """A fixed workload timed after every block, in this process and on its threads: 10 float32
+    (4, 1024, 256) x (4, 256, 256) bmm (the update's GEMMs in small) and a 64 MiB tensor copy (its
+    memory traffic). If the update slows and these slow with it, the machine changed (a neighbour,
+    the clock); if they hold while the update slows, the cause is in the run. Uses no generator."""
+
+    def __init__(self) -> None:
+        self.a, self.b = torch.ones(4, 1024, 256), torch.ones(4, 256, 256) / 256
+        self.src, self.dst = torch.ones(16 * 2**20), torch.empty(16 * 2**20)
+
+    def seconds(self) -> dict:
+        start = time.perf_counter()
+        for _ in range(10):
+            torch.bmm(self.a, self.b)
+        gemm = time.perf_counter() - start
+        start = time.perf_counter()
+        for _ in range(5):
+            self.dst.copy_(self.src)
+        return {"reference_gemm_s": gemm, "reference_copy_s": time.perf_counter() - start}
 
 
 class MallInfo2(ctypes.Structure):
@@ -64,7 +86,7 @@ def glibc_heap() -> dict:
             "heap_free_chunks": info.ordblks, "mmapped_mb": info.hblkhd * mb, "arenas": arenas}  # fmt: skip
 
 
-def diagnostics(step: int) -> dict:
+def diagnostics(step: int, reference: Reference) -> dict:
     from torch._dynamo.utils import counters
 
     stats = gc.get_stats()
@@ -72,7 +94,7 @@ def diagnostics(step: int) -> dict:
         "step": step, "time": time.time(), "gc_objects": len(gc.get_objects()),
         **{f"gc_collections_{g}": stats[g]["collections"] for g in range(3)}, **glibc_heap(),
         "compiled_frames": compiled_frames(), "graph_breaks": sum(counters["graph_break"].values()),
-        "torch_threads": torch.get_num_threads(),
+        "torch_threads": torch.get_num_threads(), **reference.seconds(),
     }  # fmt: skip
 
 
@@ -100,12 +122,12 @@ def run(args: argparse.Namespace) -> None:
     with open(path, "w", newline="") as f:
         writer = csv.DictWriter(f, DIAGNOSTIC_FIELDS)
         writer.writeheader()
-        profiles = []
+        profiles, reference = [], Reference()
         blocks = 0
 
         def on_block(step: int) -> None:
             nonlocal blocks
-            writer.writerow(diagnostics(step))
+            writer.writerow(diagnostics(step, reference))
             f.flush()
             blocks += 1
             if blocks in args.profile_blocks:  # the next block: its collection (~1 s), then its updates
@@ -144,7 +166,8 @@ def summarize(out: Path, top: int) -> None:
     with open(out / "diagnostics.csv") as f:
         diag = list(csv.DictReader(f))
     for d in (diag[1], diag[-1]):
-        print(f"  after step {d['step']}: " + ", ".join(f"{k} {float(d[k]):.4g}" for k in DIAGNOSTIC_FIELDS[2:]))
+        print(f"  after step {d['step']}: " + ", ".join(f"{k} {float(d[k]):.4g}" for k in DIAGNOSTIC_FIELDS[2:]
+                                                       if d.get(k, "") != ""))  # fmt: skip
     for profile in sorted(out.glob("profile-block*.txt")):
         print(f"{profile.name}: " + "; ".join(f"{name} {share:.1%}" for name, share in self_time(profile, top)))
 

@@ -19,7 +19,6 @@ from deep.config import (
     TWINS,
     EvalSettings,
     RunConfig,
-    check_stackable,
 )
 from deep.io import ERROR_FILE
 from deep.process import default_threads, keep_freed_memory
@@ -186,9 +185,8 @@ def main(argv: list[str] | None = None) -> int:
             from deep.train import train  # torch: imported only by the commands that train
 
             configs, run_dirs, resume = _train_config(args, parser)
-            for config in configs:
+            for config in configs:  # before the process settings and the thread message
                 config.validate()
-            check_stackable(configs)
             keep_freed_memory()
             if configs[0].threads is None:  # a sweep worker's threads come from its study instead
                 import torch

@@ -68,8 +68,7 @@ def evaluate(run_dir: Path, settings: EvalSettings, out_dir: Path | None = None,
     out_dir = Path(out_dir) if out_dir is not None else run_dir / "eval"
     if not (run_dir / "config.json").exists():
         raise ValueError(f"{run_dir} is not a run directory (no config.json)")
-    inside = out_dir.resolve().is_relative_to(run_dir.resolve())
-    with rundir.exclusive([run_dir if inside else out_dir], "ramu evaluate"):
+    with rundir.exclusive([rundir.writer_directory(run_dir, out_dir)], "ramu evaluate"):
         return _evaluate(run_dir, settings, out_dir, progress)
 
 

@@ -69,6 +69,13 @@ def exclusive(directories: Sequence[Path], what: str) -> Iterator[None]:
             _release(directory)
 
 
+def writer_directory(run_dir: Path, target: Path) -> Path:
+    """The directory whose lock a command writing into ``target`` (a directory) must hold: the run
+    directory where ``target`` lies inside it (evaluation, video: one writer per run), else ``target``."""
+    run_dir, target = Path(run_dir), Path(target)
+    return run_dir if target.resolve().is_relative_to(run_dir.resolve()) else target
+
+
 def holds_lock(directory: Path) -> bool:
     """Whether this process holds ``directory``'s write lock."""
     return Path(directory).resolve() in _held

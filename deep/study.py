@@ -41,16 +41,19 @@ class Resources:
     """What one process (one run, or ``seeds_per_process`` runs packed) needs from the machine that
     executes it (Ray task options; local thread count)."""
 
-    num_cpus: int = 1
+    # CPUs and torch threads per process. None: ``ramu sweep`` places the runs by its measured rule
+    # (deep/sweep.py ``plan_placement``: one process per idle core, spare cores as threads).
+    num_cpus: int | None = None
     num_gpus: float = 0.0
     device: str = "cpu"
     # Runs that differ only by seed train stacked in one process, up to this many (deep/sweep.py);
     # num_cpus / num_gpus are then per process. 1 = one run per process (the measured CPU default,
-    # benchmarks/README.md "Stacked seeds"; use 5 on a GPU).
+    # benchmarks/README.md "Stacked seeds"; use 5 on a GPU). Stacking is never chosen for a study:
+    # the placement rule only decides processes and threads.
     seeds_per_process: int = 1
 
     def validate(self) -> Resources:
-        if self.num_cpus < 1:
+        if self.num_cpus is not None and self.num_cpus < 1:
             raise ValueError(f"resources.num_cpus must be >= 1, got {self.num_cpus}")
         if self.seeds_per_process < 1:
             raise ValueError(f"resources.seeds_per_process must be >= 1, got {self.seeds_per_process}")

@@ -20,13 +20,18 @@ when trained alone (deep/train.py). Skipping, resuming and failures stay per run
 formed from the runs still to do whose checkpoints are at the same step, and a run whose numbers
 go non-finite fails alone while the rest of its group finishes. ``adv`` runs are never stacked.
 
-Backends: ``local`` starts one fresh 'spawn' process per group, at most ``--workers`` at a time (a
-group that dies, e.g. killed for memory, costs only itself, unlike a concurrent.futures pool, which
-breaks for every queued run; and each process's replay buffers and MuJoCo models are freed when it
-ends). ``--workers 0`` runs in this process (debugging). ``ray`` submits every group as a Ray task
-with the study's ``num_cpus``/``num_gpus`` (one fresh worker per task), on ``--ray-address`` or a
-local instance. ``num_cpus``/``num_gpus`` are per process (group); each process uses ``num_cpus``
-torch threads on either backend.
+Placement (``plan_placement``, printed at the start and recorded in every done.json): unless the
+study's ``num_cpus`` or ``--num-cpus`` / ``--workers`` say otherwise, as many processes run side by
+side as the machine has idle usable CPUs, and the idle CPUs are shared out among them as torch
+threads (1 run on 2 idle cores: 2 threads; 2 or more: 2 at a time, 1 thread each; the rest queue).
+
+Backends: ``local`` starts one fresh 'spawn' process per group, at most the placement's processes at
+a time (a group that dies, e.g. killed for memory, costs only itself, unlike a concurrent.futures
+pool, which breaks for every queued run; and each process's replay buffers and MuJoCo models are
+freed when it ends). ``--workers 0`` runs in this process (debugging). ``ray`` submits every group as
+a Ray task with ``num_cpus`` (default 1) / ``num_gpus`` (one fresh worker per task), on
+``--ray-address`` or a local instance. ``num_cpus``/``num_gpus`` are per process (group); each
+process uses that many torch threads on either backend.
 """
 
 from __future__ import annotations
@@ -49,7 +54,7 @@ from tqdm import tqdm
 from deep import rundir
 from deep.config import EvalSettings, RunConfig
 from deep.io import ERROR_FILE, atomic_text, write_error
-from deep.process import keep_freed_memory
+from deep.process import busy_cpus, keep_freed_memory, threads_for, usable_cpus
 from deep.study import Resources, RunSpec, Study, load_study, select, shipped_studies
 
 SPEC_FILE, DONE_FILE, LOG_FILE = "spec.json", "done.json", "worker.log"
@@ -106,14 +111,56 @@ def settings_conflict(run_dir: Path, spec: RunSpec) -> str:
     return f"{run_dir} holds this run with other settings ({changes}); delete it or sweep into another --out"
 
 
-def threads_per_run(resources: Resources) -> int:
-    """Torch threads of one run: the CPUs it was given (so local and Ray runs compute alike)."""
+def threads_per_run(resources: Resources) -> int | None:
+    """Torch threads of one run: the CPUs it was given (so local and Ray runs compute alike); None
+    (torch's count stays) where the placement has not set them."""
     return resources.num_cpus
 
 
-def default_workers(resources: Resources, cpus: int | None = None) -> int:
-    """Concurrent local runs: as many as the machine's CPUs hold (num_cpus each), at least one."""
-    return max(1, (cpus or os.cpu_count() or 1) // resources.num_cpus)
+@dataclass(frozen=True)
+class Placement:
+    """Where a sweep's processes run: up to ``processes`` side by side (the other groups queue; 0: as
+    Ray schedules them), ``threads`` torch threads each, up to ``seeds_per_process`` runs stacked in
+    each; ``groups`` processes to run; ``why``: what the plan came from. Printed at the start and
+    recorded in every run's done.json; the runs' ids and settings do not depend on it."""
+
+    processes: int
+    threads: int
+    seeds_per_process: int
+    groups: int
+    why: str
+
+    def describe(self) -> str:
+        side = max(1, min(self.processes, self.groups))
+        where = "as Ray schedules them" if not self.processes else f"{side} side by side, {-(-self.groups // side)} round(s)"
+        return (f"placement: {self.groups} process(es), {where}; {self.threads} torch thread(s) and up to "
+                f"{self.seeds_per_process} seed(s) each ({self.why})")  # fmt: skip
+
+
+def plan_placement(groups: int, resources: Resources, workers: int | None, usable: int, busy: float,
+                   backend: str = "local") -> Placement:  # fmt: skip
+    """The measured rule (benchmarks/README.md "Placement of a sweep"): one process per group, as many
+    side by side as there are idle usable CPUs (``usable`` minus the ``busy`` that other processes
+    keep busy, at least one), and the idle CPUs shared out among them as torch threads. On 2 idle
+    cores: 1 run gets 2 threads; 2 or more run 2 at a time on 1 thread each (2 single-seed processes
+    trained 2 seeds 1.6-1.7x faster than a stack of 2 on 2 threads). A study's ``num_cpus`` (or
+    ``--num-cpus``) fixes the threads, ``--workers`` the processes; stacking (``seeds_per_process``)
+    is only ever what the study or ``--seeds-per-process`` says. On Ray the cluster places the
+    processes: ``num_cpus`` each (default 1)."""
+    given = [name for name, value in (("num_cpus", resources.num_cpus), ("--workers", workers)) if value]
+    if backend == "ray":
+        return Placement(0, resources.num_cpus or 1, resources.seeds_per_process, groups,
+                         "Ray's scheduler; " + (", ".join(given) + " given" if given else "num_cpus 1 each"))  # fmt: skip
+    idle = threads_for(usable, busy)
+    if resources.num_cpus is not None:
+        threads = resources.num_cpus
+        processes = workers or max(1, min(groups, idle // threads))
+    else:
+        processes = workers or max(1, min(groups, idle))
+        threads = max(1, idle // processes)
+    why = f"{usable} usable CPU(s), {busy:.1f} kept busy by other processes"
+    return Placement(processes, threads, resources.seeds_per_process, groups,
+                     why + (f"; {', '.join(given)} given" if given else ""))  # fmt: skip
 
 
 def status_line(outcomes: Sequence[Outcome], running: int) -> str:
@@ -212,10 +259,12 @@ def record_failure(run_dir: Path, spec: RunSpec, error: str) -> Outcome:
 
 
 def execute_group(specs: Sequence[RunSpec], run_dirs: Sequence[Path | str], runner: Runner = train_and_evaluate,
-                  resources: Resources | None = None, keep_checkpoint: bool = False) -> list[Outcome]:  # fmt: skip
+                  resources: Resources | None = None, keep_checkpoint: bool = False,
+                  placement: Placement | None = None) -> list[Outcome]:  # fmt: skip
     """Run a group of study runs to completion in this process, stacked (skip the finished ones,
     resume if interrupted); never raises for the runs' own errors: each is saved in its
-    run_dir/error.json and returned as a failed Outcome. One Outcome per run, in order."""
+    run_dir/error.json and returned as a failed Outcome. One Outcome per run, in order. The sweep's
+    ``placement`` goes into each done.json."""
     run_dirs, resources = [Path(d) for d in run_dirs], resources or Resources()
     outcomes: dict[str, Outcome] = {}
     todo: list[tuple[RunSpec, Path]] = []
@@ -237,7 +286,7 @@ def execute_group(specs: Sequence[RunSpec], run_dirs: Sequence[Path | str], runn
 
         start, threads = time.perf_counter(), torch.get_num_threads()
         try:
-            torch.set_num_threads(threads_per_run(resources))
+            torch.set_num_threads(threads_per_run(resources) or threads)
             errors = runner(group, dirs, (dirs[0] / "checkpoint.pt").exists(), resources.device)
         except Exception:  # the group's failure must not stop the sweep: save it, report it
             errors = dict.fromkeys((s.run_id for s in group), traceback.format_exc())
@@ -251,7 +300,9 @@ def execute_group(specs: Sequence[RunSpec], run_dirs: Sequence[Path | str], runn
             if not keep_checkpoint:  # full state incl. replay buffer (~GB at 1e6 steps); policy.pt stays
                 (run_dir / "checkpoint.pt").unlink(missing_ok=True)
             marker = {"spec": spec.identity(), "seconds": seconds, "finished": time.time(),
-                      "evaluation": f"{EVAL_DIR}/evaluation.csv", "stacked_with": [s.run_id for s in group]}  # fmt: skip
+                      "evaluation": f"{EVAL_DIR}/evaluation.csv", "stacked_with": [s.run_id for s in group],
+                      "torch_threads": threads_per_run(resources) or threads,
+                      "placement": dataclasses.asdict(placement) if placement else None}  # fmt: skip
             atomic_text(json.dumps(marker, indent=2) + "\n", run_dir / DONE_FILE)
             outcomes[spec.run_id] = Outcome(spec.run_id, "done", seconds)
     return [outcomes[spec.run_id] for spec in specs]
@@ -271,7 +322,7 @@ def outcome_after_exit(run_dir: Path, spec: RunSpec, exitcode: int | None) -> Ou
 
 
 def _process_main(specs: Sequence[RunSpec], run_dirs: Sequence[str], runner: Runner, resources: Resources,
-                  keep: bool) -> list[Outcome]:  # fmt: skip
+                  keep: bool, placement: Placement | None = None) -> list[Outcome]:  # fmt: skip
     """Entry point of a worker process (local or Ray, one per group): output goes to the first run's
     worker.log; the others' worker.log says where."""
     keep_freed_memory()
@@ -284,7 +335,7 @@ def _process_main(specs: Sequence[RunSpec], run_dirs: Sequence[str], runner: Run
         sys.stdout.flush(), sys.stderr.flush()
         os.dup2(log.fileno(), 1)
         os.dup2(log.fileno(), 2)
-    return execute_group(specs, run_dirs, runner, resources, keep)
+    return execute_group(specs, run_dirs, runner, resources, keep, placement)
 
 
 # --- backends ------------------------------------------------------------------------------------
@@ -328,25 +379,25 @@ class Progress:
 
 
 def run_inline(groups: Sequence[Sequence[RunSpec]], out: Path, runner: Runner, resources: Resources, keep: bool,
-               progress: Progress) -> None:  # fmt: skip
+               placement: Placement, progress: Progress) -> None:  # fmt: skip
     """--workers 0: every group in this process, one after the other (debugging; no isolation)."""
     for group in groups:
         progress.show(group)
-        for outcome in execute_group(group, [run_dir_of(out, s) for s in group], runner, resources, keep):
+        for outcome in execute_group(group, [run_dir_of(out, s) for s in group], runner, resources, keep, placement):
             progress.finish(outcome)
 
 
 def run_local(groups: Sequence[Sequence[RunSpec]], out: Path, runner: Runner, resources: Resources, keep: bool,
-              workers: int, progress: Progress) -> None:  # fmt: skip
-    """At most ``workers`` groups at a time, each in a fresh 'spawn' process."""
+              placement: Placement, progress: Progress) -> None:  # fmt: skip
+    """At most ``placement.processes`` groups at a time, each in a fresh 'spawn' process."""
     context = multiprocessing.get_context("spawn")  # no forked torch/MuJoCo state; CUDA-safe
     queue, running = list(groups), {}
     running_specs = lambda: [s for group, _ in running.values() for s in group]  # noqa: E731
     try:
         while queue or running:
-            while queue and len(running) < workers:
+            while queue and len(running) < placement.processes:
                 group = queue.pop(0)
-                args = (group, [str(run_dir_of(out, s)) for s in group], runner, resources, keep)
+                args = (group, [str(run_dir_of(out, s)) for s in group], runner, resources, keep, placement)
                 process = context.Process(target=_process_main, args=args, name=group[0].run_id)
                 process.start()
                 running[process.sentinel] = (group, process)
@@ -363,7 +414,7 @@ def run_local(groups: Sequence[Sequence[RunSpec]], out: Path, runner: Runner, re
 
 
 def run_ray(groups: Sequence[Sequence[RunSpec]], out: Path, runner: Runner, resources: Resources, keep: bool,
-            address: str | None, workers: int | None, progress: Progress) -> None:  # fmt: skip
+            placement: Placement, address: str | None, workers: int | None, progress: Progress) -> None:  # fmt: skip
     """Every group a Ray task needing the study's CPUs/GPUs; ``out`` must be visible to every node."""
     try:
         import ray
@@ -385,7 +436,7 @@ def run_ray(groups: Sequence[Sequence[RunSpec]], out: Path, runner: Runner, reso
     running_specs = lambda: [s for group in pending.values() for s in group]  # noqa: E731
     try:
         pending = {
-            task.remote(group, [str(run_dir_of(out, s)) for s in group], runner, resources, keep): group
+            task.remote(group, [str(run_dir_of(out, s)) for s in group], runner, resources, keep, placement): group
             for group in groups
         }
         while pending:
@@ -449,15 +500,20 @@ def _sweep(study: Study, out: Path, specs: Sequence[RunSpec], backend: str, work
             bar.finish(Outcome(spec.run_id, "skipped"))
         else:
             todo.append(spec)
-    resources, keep = study.resources, study.keep_checkpoints
-    groups = pack(todo, resources.seeds_per_process, lambda s: checkpoint_step(run_dir_of(out, s)))
+    keep = study.keep_checkpoints
+    groups = pack(todo, study.resources.seeds_per_process, lambda s: checkpoint_step(run_dir_of(out, s)))
+    placement = plan_placement(len(groups), study.resources, 1 if workers == 0 else workers, usable_cpus(),
+                               busy_cpus() if groups and backend == "local" else 0.0, backend)  # fmt: skip
+    resources = dataclasses.replace(study.resources, num_cpus=placement.threads)
+    if groups:
+        print(f"ramu sweep: {placement.describe()}", flush=True)
     try:
         if backend == "ray":
-            run_ray(groups, out, runner, resources, keep, ray_address, workers, bar)
+            run_ray(groups, out, runner, resources, keep, placement, ray_address, workers, bar)
         elif workers == 0:
-            run_inline(groups, out, runner, resources, keep, bar)
+            run_inline(groups, out, runner, resources, keep, placement, bar)
         else:
-            run_local(groups, out, runner, resources, keep, workers or default_workers(resources), bar)
+            run_local(groups, out, runner, resources, keep, placement, bar)
     finally:
         outcomes = bar.close()
     order = {s.run_id: i for i, s in enumerate(specs)}
@@ -480,12 +536,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--workers",
         type=int,
         default=None,
-        help="local: concurrent runs (default CPUs // num_cpus; 0 = in this process)",
+        help="local: processes side by side (default: by the placement rule; 0 = in this process)",
     )
     parser.add_argument(
         "--ray-address", default=None, help="Ray cluster to join (e.g. auto); default a local instance"
     )
-    parser.add_argument("--num-cpus", type=int, default=None, help="CPUs (and torch threads) per process")
+    parser.add_argument("--num-cpus", type=int, default=None,
+                        help="CPUs (and torch threads) per process (default: the study's, else the placement rule)")  # fmt: skip
     parser.add_argument(
         "--num-gpus", type=float, default=None, help="GPUs per process (Ray; fractions share a GPU)"
     )

@@ -441,8 +441,7 @@ def video(run_dir: Path, settings: VideoSettings, out: Path | None = None, progr
     fps = output_fps(settings, probe.metadata["render_fps"], out.suffix.lower())
     probe.close()
     out.parent.mkdir(parents=True, exist_ok=True)
-    inside = out.resolve().is_relative_to(Path(run_dir).resolve())
-    with rundir.exclusive([Path(run_dir) if inside else out.parent], "ramu video"):  # one writer per directory
+    with rundir.exclusive([rundir.writer_directory(run_dir, out.parent)], "ramu video"):
         write_frames(out, frames(config, actor, values, settings), fps, settings.episodes * settings.steps, progress)
     return out
 

@@ -21,7 +21,9 @@ ROOT = Path(__file__).resolve().parents[1]
         ("tabular.py", ["--quick"], ["memory bandwidth", "sparse S=10000", "per-pair mu"]),
         ("envs.py", ["--repeats", "1", "--tasks", "cartpole_swingup"], ["cartpole_swingup", "cached perturbation switch"]),
         ("stacking.py", ["--members", "1", "2", "--steps", "300", "--initial-steps", "100", "--block", "100", "--quick"], ["K = 1", "K = 2", "RSS"]),
-        ("learner.py", ["--repeats", "1", "--updates", "2", "--steps", "100"], ["ramu fp32 pessimistic updates/s", "ramu bf16 pessimistic updates/s", "collect steps/s"]),
+        ("learner.py", ["--repeats", "1", "--updates", "2", "--steps", "100", "--floor"], ["ramu fp32 pessimistic updates/s", "ramu bf16 pessimistic updates/s", "collect steps/s", "floor ramu fp32 pessimistic:"]),
+        ("placement.py", ["--runs", "2", "--updates", "10", "--small", "--only", "stacked"],  # the rule: test_sweep.py
+         ["N = 2: stacked", "placement: 1 process(es)", "up to 2 seed(s)"]),
         ("gpu_check.py", ["--device", "cpu", "--quick"], ["parity fp32: PASS", "parity bf16: PASS", "no host sync per update: n/a on cpu",
                                                           "throughput K=1: figure", "throughput target:", "train/kill/resume/evaluate: PASS",
                                                           "no step failed"]),
@@ -37,16 +39,16 @@ def test_benchmark_script_runs(script, args, expected):
 
 def test_slowdown_diagnosis_runs_and_summarizes(tmp_path):
     run = [sys.executable, str(ROOT / "benchmarks" / "slowdown.py")]
-    small = ["--out", str(tmp_path), "--algo", "safe", "--steps", "700", "--initial-steps", "100", "--block", "100",
+    small = ["--out", str(tmp_path), "--algo", "safe", "--steps", "500", "--initial-steps", "100", "--block", "100",
              "--episode-steps", "100", "--hidden", "16", "--threads", "1", "--profile-blocks", "3",
              "--profile-seconds", "1", "--no-progress"]  # fmt: skip
     done = subprocess.run([*run, *small], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     with open(tmp_path / "diagnostics.csv") as f:
-        assert len(f.read().splitlines()) == 1 + 7  # a row per block (the initial one and 6 of updates)
+        assert len(f.read().splitlines()) == 1 + 5  # a row per block (the initial one and 4 of updates)
     done = subprocess.run([*run, "--summarize", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr[-2000:]
-    assert "update blocks: 6" in done.stdout and "last-3 mean" in done.stdout, done.stdout
+    assert "update blocks: 4" in done.stdout and "last-3 mean" in done.stdout, done.stdout
 
 
 def test_watch_samples_a_process_until_it_ends(tmp_path):

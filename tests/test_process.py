@@ -38,17 +38,21 @@ def test_block_meter_counts_gc_time_page_faults_and_resident_memory():
         pages = mmap.mmap(-1, size)  # anonymous: every page faults in once, on its first write
         for offset in range(0, size, mmap.PAGESIZE):
             pages[offset] = 1
-        cycles = [[] for _ in range(200_000)]
-        for c in cycles:
-            c.append(c)  # reference cycles: only the collector frees them
-        del cycles
-        began = time.perf_counter()
-        gc.collect()
-        collect_time = time.perf_counter() - began
+        gc.disable()  # only the collection below (automatic ones would add their own time)
+        try:
+            cycles = [[] for _ in range(200_000)]
+            for c in cycles:
+                c.append(c)  # reference cycles: only the collector frees them
+            del cycles
+            began = time.perf_counter()
+            gc.collect()
+            collect_time = time.perf_counter() - began
+        finally:
+            gc.enable()
         read = meter.read()
         assert read["minor_faults"] >= 0.9 * size / mmap.PAGESIZE
         assert read["rss_mb"] >= before + 0.9 * size / 2**20
-        assert 0 < read["gc_s"] <= collect_time + 0.5  # the collection above, plus any automatic ones
+        assert 0.5 * collect_time <= read["gc_s"] <= collect_time
         assert 0.0 <= read["steal_share"] <= 1.0
         pages.close()
     finally:

@@ -42,13 +42,13 @@ def test_committed_summary_is_the_report_of_the_committed_runs(tmp_path, name):
 @pytest.mark.parametrize("name", COMMITTED)
 def test_committed_runs_are_the_shipped_study_finished_and_without_large_files(name):
     """Every run of the shipped study is committed, finished, with the settings it has now (so a
-    change to the study's runs needs new results; its prose description may change)."""
+    change to the study's runs needs new results; its prose description and where its runs execute,
+    ``[resources]``, may change, as for a sweep resumed into the same directory)."""
     study, results = load_study(name), RESULTS / name
     committed = json.loads((results / "study.json").read_text())
     shipped = json.loads(json.dumps(study_record(study)))
-    assert {k: v for k, v in committed.items() if k != "description"} == {
-        k: v for k, v in shipped.items() if k != "description"
-    }
+    free = ("description", "resources")
+    assert {k: v for k, v in committed.items() if k not in free} == {k: v for k, v in shipped.items() if k not in free}
     assert {r.run_id for r in load_results([results])} == {spec.run_id for spec in study.runs()}
     for spec in study.runs():
         saved = json.loads((results / "runs" / spec.run_id / "spec.json").read_text())

@@ -237,6 +237,7 @@ def test_a_sweep_killed_at_random_moments_ends_as_an_uninterrupted_one(tmp_path)
         'tasks = ["cartpole_swingup"]\nalgos = ["safe"]\nseeds = 1\nsteps = 300\n'
         "[train]\ninitial_steps = 100\nblock = 50\ncheckpoint_every = 50\nbuffer_size = 300\nepisode_steps = 50\n"
         "hidden = 8\nbatch_size = 8\naction_samples = 2\n[evaluate]\nepisodes = 1\ngrid = 2\nmax_steps = 20\n"
+        "[resources]\nnum_cpus = 1\n"  # fixed threads: the placement rule would follow the machine's load
     )
     command = lambda out: [sys.executable, "-m", "deep.sweep", str(study), "--out", str(out), "--no-progress"]  # noqa: E731
     start = time.monotonic()

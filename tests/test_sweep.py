@@ -21,8 +21,10 @@ from deep.sweep import (
     ERROR_FILE,
     SPEC_FILE,
     EachRun,
+    Placement,
     execute_group,
     main,
+    plan_placement,
     run_dir_of,
     sweep,
     train_and_evaluate,
@@ -103,6 +105,51 @@ def test_failures_are_reported_killed_runs_resume_and_finished_runs_are_skipped(
     finished = [r.run_id for r in study.runs() if r.algo != "dr"]
     third = sweep(study, tmp_path, workers=0, runner=EachRun(never_called), only=finished, progress=False)
     assert [o.status for o in third] == ["skipped"] * 3
+
+
+@pytest.mark.parametrize("groups, num_cpus, workers, usable, busy, expected", [
+    (1, None, None, 2, 0.0, (1, 2)),  # one run: both idle cores as its threads
+    (2, None, None, 2, 0.0, (2, 1)),  # the measured best on 2 cores: side by side, 1 thread each
+    (6, None, None, 2, 0.0, (2, 1)),  # the rest queue
+    (2, None, None, 2, 1.0, (1, 1)),  # one core kept busy by another job
+    (3, None, None, 8, 0.0, (3, 2)),  # spare cores shared out as threads
+    (2, 2, None, 2, 0.0, (1, 2)),  # the study's num_cpus fixes the threads
+    (4, 1, None, 4, 0.0, (4, 1)),
+    (4, None, 1, 2, 0.0, (1, 2)),  # --workers 1: one at a time, on the idle cores
+    (4, 2, 3, 2, 0.0, (3, 2)),  # both given: as given
+])  # fmt: skip
+def test_placement_rule(groups, num_cpus, workers, usable, busy, expected):
+    plan = plan_placement(groups, Resources(num_cpus=num_cpus, seeds_per_process=3), workers, usable, busy)
+    assert (plan.processes, plan.threads) == expected
+    assert plan.seeds_per_process == 3 and plan.groups == groups  # stacking is never the rule's choice
+    ray = plan_placement(groups, Resources(num_cpus=num_cpus), workers, usable, busy, backend="ray")
+    assert (ray.processes, ray.threads) == (0, num_cpus or 1)
+
+
+def record_threads(spec, run_dir, resume, device):
+    began = time.time()
+    time.sleep(1.0)
+    (run_dir / "threads.json").write_text(json.dumps([torch.get_num_threads(), began, time.time()]))
+
+
+def test_sweep_places_runs_by_the_rule_prints_it_and_records_it(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr("deep.sweep.usable_cpus", lambda: 2)
+    monkeypatch.setattr("deep.sweep.busy_cpus", lambda: 0.0)
+    study = parse_study(FAKE | {"algos": ["safe", "ramu", "dr"]})
+    assert study.resources.num_cpus is None
+    outcomes = sweep(study, tmp_path, runner=EachRun(record_threads), progress=False)
+    assert [o.status for o in outcomes] == ["done"] * 3
+    assert "placement: 3 process(es), 2 side by side, 2 round(s); 1 torch thread(s)" in capsys.readouterr().out
+    spans = []
+    for spec in study.runs():
+        run_dir = run_dir_of(tmp_path, spec)
+        threads, began, ended = json.loads((run_dir / "threads.json").read_text())
+        done = json.loads((run_dir / DONE_FILE).read_text())
+        assert threads == done["torch_threads"] == 1
+        assert Placement(**done["placement"]) == plan_placement(3, study.resources, None, 2, 0.0)
+        spans.append((began, ended))
+    overlapping = max(sum(b <= t < e for b, e in spans) for t, _ in spans)
+    assert overlapping == 2  # two side by side, never three
 
 
 def test_changed_settings_are_refused_not_mixed(tmp_path):
@@ -229,7 +276,7 @@ def test_ray_backend_makes_the_same_files_as_the_local_backend(tmp_path):
     import ray  # a test dependency: this test must run, never skip
 
     """Both backends pack the two seeds of a run into one process (seeds_per_process = 2)."""
-    study = tiny_smoke(seeds=(0, 1), resources=Resources(seeds_per_process=2))
+    study = tiny_smoke(seeds=(0, 1), resources=Resources(num_cpus=1, seeds_per_process=2))
     first = [r.run_id for r in study.runs() if r.algo == "safe" and r.task == "cartpole_swingup"]
     local = sweep(study, tmp_path / "local", backend="local", workers=2, only=first, progress=False)
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
