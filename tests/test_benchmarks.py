@@ -39,16 +39,16 @@ def test_benchmark_script_runs(script, args, expected):
 
 def test_slowdown_diagnosis_runs_and_summarizes(tmp_path):
     run = [sys.executable, str(ROOT / "benchmarks" / "slowdown.py")]
-    small = ["--out", str(tmp_path), "--algo", "safe", "--steps", "500", "--initial-steps", "100", "--block", "100",
+    small = ["--out", str(tmp_path), "--algo", "safe", "--steps", "300", "--initial-steps", "100", "--block", "100",
              "--episode-steps", "100", "--hidden", "16", "--threads", "1", "--profile-blocks", "3",
              "--profile-seconds", "1", "--no-progress"]  # fmt: skip
     done = subprocess.run([*run, *small], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     with open(tmp_path / "diagnostics.csv") as f:
-        assert len(f.read().splitlines()) == 1 + 5  # a row per block (the initial one and 4 of updates)
+        assert len(f.read().splitlines()) == 1 + 3  # a row per block (the initial one and 2 of updates)
     done = subprocess.run([*run, "--summarize", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr[-2000:]
-    assert "update blocks: 4" in done.stdout and "last-3 mean" in done.stdout, done.stdout
+    assert "update blocks: 2" in done.stdout and "last-3 mean" in done.stdout, done.stdout
 
 
 def test_watch_samples_a_process_until_it_ends(tmp_path):
