@@ -285,8 +285,9 @@ def execute_group(specs: Sequence[RunSpec], run_dirs: Sequence[Path | str], runn
         import torch  # the worker's side: a sweep that only plans or lists never imports it
 
         start, threads = time.perf_counter(), torch.get_num_threads()
+        run_threads = threads_per_run(resources) or threads
         try:
-            torch.set_num_threads(threads_per_run(resources) or threads)
+            torch.set_num_threads(run_threads)
             errors = runner(group, dirs, (dirs[0] / "checkpoint.pt").exists(), resources.device)
         except Exception:  # the group's failure must not stop the sweep: save it, report it
             errors = dict.fromkeys((s.run_id for s in group), traceback.format_exc())
@@ -301,7 +302,7 @@ def execute_group(specs: Sequence[RunSpec], run_dirs: Sequence[Path | str], runn
                 (run_dir / "checkpoint.pt").unlink(missing_ok=True)
             marker = {"spec": spec.identity(), "seconds": seconds, "finished": time.time(),
                       "evaluation": f"{EVAL_DIR}/evaluation.csv", "stacked_with": [s.run_id for s in group],
-                      "torch_threads": threads_per_run(resources) or threads,
+                      "torch_threads": run_threads,
                       "placement": dataclasses.asdict(placement) if placement else None}  # fmt: skip
             atomic_text(json.dumps(marker, indent=2) + "\n", run_dir / DONE_FILE)
             outcomes[spec.run_id] = Outcome(spec.run_id, "done", seconds)
