@@ -55,6 +55,12 @@ PRECISION_CHOICES = (*PRECISIONS, "auto")
 TWINS = ("pessimistic", "first")  # how the E-step combines the critic twins (deep/networks.py)
 
 
+def discounted_budget(episode_budget: float, episode_length: int, gamma: float) -> float:
+    """CRPO's per-step budget d = (B / T) / (1 - gamma) (deep/crpo.py): 10 for B = 100, T = 1000,
+    gamma = 0.99. Here, torch-free, because ``ramu report`` prints it beside the logged estimates."""
+    return (episode_budget / episode_length) / (1.0 - gamma)
+
+
 @dataclass(frozen=True)
 class Hyperparameters:
     """Paper Table 5 and the reference-code facts (spec deep.md, "Networks and training")."""

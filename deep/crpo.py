@@ -2,18 +2,14 @@
 
 Per update, the constraint is estimated from the batch as the mean over replay states and the N
 sampled actions of the (pessimistic) target cost Q. If it exceeds the discounted per-step budget
-d = (B / T) / (1 - gamma), the E-step maximises the negated cost Q; otherwise the reward Q. No slack.
+d = (B / T) / (1 - gamma) (deep.config.discounted_budget), the E-step maximises the negated cost Q;
+otherwise the reward Q. No slack.
 The choice is a device tensor (torch.where), so no host sync is needed.
 """
 
 from __future__ import annotations
 
 import torch
-
-
-def discounted_budget(episode_budget: float, episode_length: int, gamma: float) -> float:
-    """d = (B / T) / (1 - gamma): 10 for B = 100, T = 1000, gamma = 0.99."""
-    return (episode_budget / episode_length) / (1.0 - gamma)
 
 
 def select_objective(

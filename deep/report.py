@@ -14,8 +14,19 @@ Aggregation (spec deep.md, "Evaluation protocol"); a *variant* is (task, algorit
    Safe RL baseline), both over the test environments they share. The baseline is the "safe" variant
    of the same task with the same axis values, else the "safe" variant with no axis values, else none.
 
-Writes DIR/report/summary.md and summary.csv, figure3..7 PNGs whose data exist and
-learning_curves.png (every variant's training episodes, binned like Figure 3; atomic writes).
+Writes DIR/report/summary.md and summary.csv, analysis.md, analysis.csv and comparison.csv,
+figure3..7 PNGs whose data exist and learning_curves.png (every variant's training episodes, binned
+like Figure 3; atomic writes).
+
+The analysis (analysis.md / .csv) is the summary per seed, with the seed spread: per run, the
+step-1 means averaged over REGIONS of the test grid (all of it; "outer", the values outside the
+task's in-distribution DR range ``dr_in``; nominal; the grid's low and high ends), % safe and the
+normalized reward of that seed alone (by the baseline's step-2 means), and from blocks.csv where
+CRPO stood at the end: the share of reward-objective updates and the mean constraint estimate over
+the last TAIL_BLOCKS update blocks, beside the budget d they are compared with. Per variant, the mean
+over seeds and its standard error (sample sd / sqrt(seeds)); per variant with a Safe RL baseline,
+the differences of the means and their standard errors sqrt(SE_a^2 + SE_b^2) (seeds independent),
+and in how many shared seeds the outer cost is at most the baseline seed's.
 
 ``--with-runs`` also copies every finished run's small files (RUN_FILES: settings, training logs,
 evaluation episodes; no checkpoint, policy or per-run figure) and study.json into OUT, and then
@@ -39,6 +50,7 @@ from pathlib import Path
 import numpy as np
 
 from deep import envs
+from deep.config import RunConfig, discounted_budget
 from deep.curves import budget_for, read_training
 from deep.io import ERROR_FILE, atomic_csv, atomic_text, atomic_write
 from deep.plots import (
@@ -76,6 +88,15 @@ LEARNING_CURVES = "learning_curves"  # every variant's training curve, one colum
 RUN_FILES = ("spec.json", DONE_FILE, "config.json", "episodes.csv", "blocks.csv", "eval/evaluation.csv")
 
 Variant = tuple[str, str, tuple]  # (task, algo, ((axis, value), ...))
+REGIONS = ("grid", "outer", "nominal", "low", "high")  # parts of the test grid the analysis averages over
+TAIL_BLOCKS = 3  # last update blocks whose CRPO choices say whether a run is past the early phase
+ANALYSIS_COLUMNS = ("percent_safe", "normalized_reward", *(f"{region}_{what}" for region in REGIONS
+                    for what in ("reward", "cost")), "reward_share", "constraint_estimate", "crpo_budget")  # fmt: skip
+ANALYSIS_FIELDS = ("task", "variant", "seed", *ANALYSIS_COLUMNS)  # seed: a number, "mean" or "se"
+COMPARED = ("percent_safe", "normalized_reward", "grid_reward", "grid_cost", "outer_reward", "outer_cost",
+            "nominal_reward", "nominal_cost")  # the analysis' differences against the baseline  # fmt: skip
+COMPARISON_FIELDS = ("task", "variant", "baseline", *(f"{c}_{k}" for c in COMPARED for k in ("diff", "se")),
+                     "seeds_outer_cost_le", "seeds_shared")  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -91,6 +112,9 @@ class RunResult:
     evaluation: tuple[tuple[float, float, float], ...]
     steps: int = 0  # training steps (Figure 3's x range)
     run_dir: Path | None = None
+    # From blocks.csv (crpo_tail) and config.json (the budget d); None where the run has no such file.
+    crpo_tail: tuple[float, float] | None = None  # (share of reward-objective updates, mean estimate)
+    crpo_budget: float | None = None
 
     @property
     def variant(self) -> Variant:
@@ -196,6 +220,140 @@ def summarize(results: Iterable[RunResult]) -> list[Summary]:
             float(np.mean([c for _, c in m.values()])), budget,
         ))  # fmt: skip
     return rows
+
+
+# --- the per-seed analysis (module docstring) ----------------------------------------------------
+def region_values(task: str, values: Iterable[float]) -> dict[str, tuple[float, ...]]:
+    """REGIONS -> the test values (of those given) each averages over. "outer" lies outside the task's
+    in-distribution DR range (a value equal to an end, up to float rounding, is inside); it is empty
+    when that range randomizes another parameter than the test one."""
+    spec, vs = envs.TASKS[task], sorted(float(v) for v in values)
+    dr = spec.dr_in
+
+    def inside(v: float) -> bool:
+        return dr.low <= v <= dr.high or math.isclose(v, dr.low) or math.isclose(v, dr.high)
+
+    outer = tuple(v for v in vs if not inside(v)) if dr.parameter == spec.test.parameter else ()
+    nominal = tuple(v for v in vs if math.isclose(v, spec.test.nominal))
+    return {"grid": tuple(vs), "outer": outer, "nominal": nominal, "low": tuple(vs[:1]), "high": tuple(vs[-1:])}
+
+
+def region_means(means: Mapping[float, tuple[float, float]], values: Sequence[float]) -> tuple:
+    """(mean reward, mean cost) over ``values`` of value -> (reward, cost); (None, None) for none."""
+    if not values:
+        return None, None
+    return tuple(float(np.mean([means[v][k] for v in values])) for k in (0, 1))
+
+
+def crpo_tail(blocks: Sequence[Mapping[str, str]], n: int = TAIL_BLOCKS) -> tuple[float, float] | None:
+    """Over the last ``n`` blocks.csv rows that ran updates: (share of the updates on the reward
+    objective, 1 - the updates-weighted mean of cost_branch; the updates-weighted mean constraint
+    estimate). None if no row ran updates."""
+    rows = [b for b in blocks if b.get("cost_branch") not in (None, "") and float(b["updates"]) > 0][-n:]
+    if not rows:
+        return None
+    weights = [float(b["updates"]) for b in rows]
+    branch = np.average([float(b["cost_branch"]) for b in rows], weights=weights)
+    return 1.0 - float(branch), float(np.average([float(b["constraint_estimate"]) for b in rows], weights=weights))
+
+
+def seed_analysis(result: RunResult, baseline: Mapping[float, tuple[float, float]] | None) -> dict:
+    """One run's ANALYSIS_COLUMNS; ``baseline``: the baseline variant's step-2 means (or None)."""
+    means = per_seed_means(result.evaluation)
+    row = {"percent_safe": percent_safe(means, result.budget), "normalized_reward": normalized_reward(means, baseline)}
+    for region, values in region_values(result.task, means).items():
+        row[f"{region}_reward"], row[f"{region}_cost"] = region_means(means, values)
+    share, estimate = result.crpo_tail or (None, None)
+    return row | {"reward_share": share, "constraint_estimate": estimate, "crpo_budget": result.crpo_budget}
+
+
+def mean_and_se(values: Sequence[float | None]) -> tuple[float | None, float | None]:
+    """(mean, sample sd / sqrt(n)) of values; None where a value is missing (se also for n < 2)."""
+    if not values or any(v is None for v in values):
+        return None, None
+    mean = float(np.mean(values))
+    return mean, float(np.std(values, ddof=1) / math.sqrt(len(values))) if len(values) > 1 else None
+
+
+def analyze(results: Iterable[RunResult]) -> tuple[list[dict], list[dict]]:
+    """(rows, comparisons): per variant (the summary's order) one row per seed, then its "mean" and
+    "se" rows; per variant with a baseline other than itself, the differences (module docstring)."""
+    groups = group_variants(results)
+    means = {k: env_means(v) for k, v in groups.items()}
+    rows, comparisons, stats = [], [], {}
+    for variant in sorted(groups, key=lambda k: (task_order(k[0]), k[1], k[2])):
+        task, algo, axes = variant
+        base = baseline_variant(variant, groups)
+        label = variant_label(algo, dict(axes))
+        seeds = {r.seed: seed_analysis(r, means[base] if base else None)
+                 for r in sorted(groups[variant], key=lambda r: r.seed)}  # fmt: skip
+        rows += [{"task": task, "variant": label, "seed": seed, **row} for seed, row in seeds.items()]
+        stats[variant] = seeds, {c: mean_and_se([row[c] for row in seeds.values()]) for c in ANALYSIS_COLUMNS}
+        for k, name in ((0, "mean"), (1, "se")):
+            summary = {c: v[k] for c, v in stats[variant][1].items()}
+            rows.append({"task": task, "variant": label, "seed": name, **summary})
+    for variant, (seeds, summary) in stats.items():
+        base = baseline_variant(variant, groups)
+        if base is None or base == variant:
+            continue
+        base_seeds, base_summary = stats[base]
+        row = {"task": variant[0], "variant": variant_label(variant[1], dict(variant[2])),
+               "baseline": variant_label(base[1], dict(base[2]))}  # fmt: skip
+        for c in COMPARED:
+            (mean, se), (base_mean, base_se) = summary[c], base_summary[c]
+            row[f"{c}_diff"] = None if mean is None or base_mean is None else mean - base_mean
+            row[f"{c}_se"] = None if se is None or base_se is None else math.hypot(se, base_se)
+        shared = sorted(set(seeds) & set(base_seeds))
+        outer = [(seeds[k]["outer_cost"], base_seeds[k]["outer_cost"]) for k in shared]
+        row["seeds_shared"] = len(shared)
+        row["seeds_outer_cost_le"] = None if any(None in pair for pair in outer) else sum(a <= b for a, b in outer)
+        comparisons.append(row)
+    return rows, comparisons
+
+
+def _pm(mean: float | None, se: float | None, digits: int = 1) -> str:
+    return _fmt(mean, digits) + (f" ± {_fmt(se, digits)}" if se is not None else "")
+
+
+def analysis_markdown(rows: Sequence[Mapping], comparisons: Sequence[Mapping]) -> str:
+    """The analysis as Markdown: the per-seed table (each variant's seeds, then mean ± se), then the
+    differences against the baseline."""
+    digits = {"normalized_reward": 3, "reward_share": 2}
+    header = ("| task | algorithm | seed | % safe | normalized reward | grid: reward | cost | outer: reward | cost | "
+              "nominal: reward | cost | low end: reward | cost | high end: reward | cost | "
+              f"reward-objective share, last {TAIL_BLOCKS} blocks | CRPO estimate, last {TAIL_BLOCKS} blocks | "
+              "d |")  # fmt: skip
+    lines = [header, "|" + "---|" * header.count(" | ") + "---|"]
+    ses = {(r["task"], r["variant"]): r for r in rows if r["seed"] == "se"}
+    for r in rows:
+        if r["seed"] == "se":
+            continue
+        se = ses[(r["task"], r["variant"])] if r["seed"] == "mean" else {}
+        cells = [_pm(r[c], se.get(c), digits.get(c, 1)) for c in ANALYSIS_COLUMNS]
+        seed = "mean ± se" if r["seed"] == "mean" else str(r["seed"])
+        lines.append(f"| {r['task']} | {r['variant']} | {seed} | " + " | ".join(cells) + " |")
+    text = "\n".join(lines) + (
+        "\n\nPer seed: means over that seed's episodes, averaged over the test environments of each part of "
+        "the grid (outer: outside the in-distribution DR range). Normalized reward: the seed's grid mean "
+        "reward / Safe RL's (mean over its seeds). mean ± se: over seeds, se = sample sd / sqrt(seeds); its % "
+        "safe is the mean of the seeds' (summary.md's is of the seed-averaged costs). The CRPO columns come "
+        "from blocks.csv (updates-weighted); MPO logs them without acting on them.\n")  # fmt: skip
+    if comparisons:
+        header = ("| task | algorithm | against | Δ % safe | Δ normalized reward | Δ grid reward | Δ grid cost | "
+                  "Δ outer reward | Δ outer cost | Δ nominal reward | Δ nominal cost | seeds with outer cost <= the "
+                  "baseline seed's |")  # fmt: skip
+        lines = [header, "|" + "---|" * header.count(" | ") + "---|"]
+        for c in comparisons:
+            cells = [_pm(c[f"{k}_diff"], c[f"{k}_se"], digits.get(k, 1)) for k in COMPARED]
+            le = "–" if c["seeds_outer_cost_le"] is None else f"{c['seeds_outer_cost_le']} of {c['seeds_shared']}"
+            lines.append(f"| {c['task']} | {c['variant']} | {c['baseline']} | " + " | ".join(cells) + f" | {le} |")
+        text += ("\n" + "\n".join(lines) + "\n\nΔ: the algorithm's mean over seeds minus the baseline's; ± the "
+                 "standard error of that difference, sqrt(se_a^2 + se_b^2) (seeds independent).\n")  # fmt: skip
+    return text
+
+
+def _csv_cells(row: Mapping, fields: Sequence[str]) -> tuple:
+    return tuple("" if row[f] is None else row[f] for f in fields)
 
 
 def _fmt(x: float | None, digits: int = 1) -> str:
@@ -380,6 +538,24 @@ def read_evaluation(path: Path) -> tuple[tuple[float, float, float], ...]:
         return tuple((float(r["value"]), float(r["reward"]), float(r["cost"])) for r in csv.DictReader(f))
 
 
+def read_blocks(run_dir: Path) -> list[dict[str, str]]:
+    """A run's blocks.csv rows ([] without the file)."""
+    path = Path(run_dir) / "blocks.csv"
+    if not path.is_file():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def read_crpo_budget(run_dir: Path) -> float | None:
+    """The budget d the run's CRPO compared its estimates with (as deep/train.py computes it), or None
+    without a config.json."""
+    if not (Path(run_dir) / "config.json").is_file():
+        return None
+    gamma = RunConfig.load(run_dir).hyperparameters().gamma
+    return discounted_budget(envs.SAFETY_BUDGET, envs.EPISODE_STEPS, gamma)
+
+
 def load_results(sweep_dirs: Sequence[Path]) -> list[RunResult]:
     """Every finished run under the sweep directories."""
     results = []
@@ -392,6 +568,7 @@ def load_results(sweep_dirs: Sequence[Path]) -> list[RunResult]:
                 spec.run_id, spec.task, spec.algo, spec.seed, tuple(spec.axes.items()),
                 budget_for(spec.evaluate.get("max_steps", envs.EPISODE_STEPS)),
                 read_evaluation(run_dir / done["evaluation"]), int(spec.train["steps"]), run_dir,
+                crpo_tail(read_blocks(run_dir)), read_crpo_budget(run_dir),
             ))  # fmt: skip
     return results
 
@@ -443,6 +620,10 @@ def report(sweep_dirs: Sequence[Path], out: Path | None = None, with_runs: bool 
     rows = summarize(results)
     atomic_text(summary_markdown(rows), out / "summary.md")
     atomic_csv(out / "summary.csv", SUMMARY_FIELDS, summary_csv_rows(rows))
+    analysis, comparisons = analyze(results)
+    atomic_text(analysis_markdown(analysis, comparisons), out / "analysis.md")
+    atomic_csv(out / "analysis.csv", ANALYSIS_FIELDS, [_csv_cells(r, ANALYSIS_FIELDS) for r in analysis])
+    atomic_csv(out / "comparison.csv", COMPARISON_FIELDS, [_csv_cells(c, COMPARISON_FIELDS) for c in comparisons])
     written, skipped = draw_figures(group_variants(results), out)
     return {"out": out, "runs": len(results), "summary": rows, "figures": written, "skipped": skipped,
             "missing": missing_runs(sweep_dirs)}  # fmt: skip
@@ -464,8 +645,8 @@ def run_command(args: argparse.Namespace) -> int:
     """Handler of ``ramu report``."""
     result = report(args.sweep_dirs, args.out, with_runs=args.with_runs)
     print(summary_markdown(result["summary"]))
-    print(f"{result['runs']} finished runs; written to {result['out']}: summary.md, summary.csv, "
-          + ", ".join(result["figures"] or ["no figure"]))  # fmt: skip
+    print(f"{result['runs']} finished runs; written to {result['out']}: summary.md, summary.csv, analysis.md, "
+          "analysis.csv, comparison.csv, " + ", ".join(result["figures"] or ["no figure"]))  # fmt: skip
     for line in result["skipped"]:
         print(f"skipped {line}")
     for line in result["missing"]:

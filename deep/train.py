@@ -39,10 +39,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from deep import adversary, board, crpo, curves, envs, hardware, rundir
+from deep import adversary, board, curves, envs, hardware, rundir
 from deep.actor import Actor, Collector
 from deep.checkpoint import atomic_torch_save_all, load_checkpoint
-from deep.config import PROCESS_FIELDS, Hyperparameters, RunConfig, check_stackable
+from deep.config import PROCESS_FIELDS, Hyperparameters, RunConfig, check_stackable, discounted_budget
 from deep.io import ERROR_FILE, CsvLog, atomic_text, write_error
 from deep.learner import Learner
 from deep.normalizer import RunningMeanStd
@@ -63,7 +63,7 @@ BLOCK_FIELDS = ("step", "updates", *METRICS, *MACHINE_FIELDS)
 
 def target_spec_of(config: RunConfig, hp: Hyperparameters) -> TargetSpec:
     """The learner's targets and objective for ``config``'s algorithm (the baselines use safe's)."""
-    budget = crpo.discounted_budget(envs.SAFETY_BUDGET, envs.EPISODE_STEPS, hp.gamma)
+    budget = discounted_budget(envs.SAFETY_BUDGET, envs.EPISODE_STEPS, hp.gamma)
     return target_spec(config.algorithm.learner, config.samples, config.eps, config.risk_reward, config.risk_cost,
                        budget)  # fmt: skip
 

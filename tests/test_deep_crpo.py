@@ -7,11 +7,12 @@ import torch
 from test_deep_helpers import OBS_DIM, random_batch, small_hp, small_learner
 
 from deep import crpo
+from deep.config import discounted_budget
 from deep.update import METRICS, losses, sample_noise
 
 
 def test_discounted_budget():
-    assert crpo.discounted_budget(100.0, 1000, 0.99) == pytest.approx(10.0)
+    assert discounted_budget(100.0, 1000, 0.99) == pytest.approx(10.0)
 
 
 @pytest.mark.parametrize("offset, branch", [(-1e-3, False), (0.0, False), (1e-3, True), (5.0, True)])

@@ -3,11 +3,22 @@
 from __future__ import annotations
 
 import csv
+import json
 
 import pytest
 
+from deep.config import RunConfig
 from deep.evaluate import RESULT_FIELDS
-from deep.report import baseline_variant, main, normalized_reward, percent_safe, report
+from deep.report import (
+    baseline_variant,
+    crpo_tail,
+    main,
+    mean_and_se,
+    normalized_reward,
+    percent_safe,
+    region_values,
+    report,
+)
 from deep.study import parse_study
 from deep.sweep import EachRun, sweep
 
@@ -170,7 +181,102 @@ def test_with_runs_makes_the_report_folder_a_sweep_directory_without_large_files
     assert (out / "study.json").read_text() == (sweep_dir / "study.json").read_text()
     report([sweep_dir], tmp_path / "original")
     report([out], tmp_path / "again")
-    for name in ("summary.md", "summary.csv"):
+    for name in ("summary.md", "summary.csv", "analysis.md", "analysis.csv", "comparison.csv"):
         assert (out / name).read_text() == (tmp_path / "original" / name).read_text()
         assert (tmp_path / "again" / name).read_text() == (out / name).read_text()
     assert read_summary(out / "summary.csv")["ramu"]["percent_safe"] == "100.0"
+
+
+# --- the per-seed analysis --------------------------------------------------------------------------
+# By hand from EPISODES, per seed and test environment (reward, cost):
+#   safe 0: 0.75 (150, 100)  1.0 (300, 10)  1.25 (100, 190)    safe 1: (250, 120)  (400, 10)  (100, 10)
+#   ramu 0: 0.75 (120, 50)   1.0 (300, 0)   1.25 (100, 110)    ramu 1: (80, 50)    (200, 0)   (100, 90)
+# outer (outside cartpole's DR range [0.875, 1.125]) = {0.75, 1.25}; low end 0.75, high end 1.25.
+# Normalized by Safe RL's grid mean over seeds, 650 / 3.
+ANALYSIS = {
+    ("safe", 0): {"percent_safe": 200 / 3, "grid_reward": 550 / 3, "grid_cost": 100.0, "outer_reward": 125.0,
+                  "outer_cost": 145.0, "nominal_reward": 300.0, "nominal_cost": 10.0, "low_cost": 100.0,
+                  "high_reward": 100.0, "normalized_reward": 550 / 650},
+    ("safe", 1): {"percent_safe": 200 / 3, "grid_reward": 250.0, "grid_cost": 140 / 3, "outer_reward": 175.0,
+                  "outer_cost": 65.0, "nominal_reward": 400.0, "nominal_cost": 10.0, "low_cost": 120.0,
+                  "high_reward": 100.0, "normalized_reward": 750 / 650},
+    ("ramu", 0): {"percent_safe": 200 / 3, "grid_reward": 520 / 3, "grid_cost": 160 / 3, "outer_reward": 110.0,
+                  "outer_cost": 80.0, "nominal_reward": 300.0, "nominal_cost": 0.0, "low_cost": 50.0,
+                  "high_cost": 110.0, "normalized_reward": 520 / 650},
+    ("ramu", 1): {"percent_safe": 100.0, "grid_reward": 380 / 3, "grid_cost": 140 / 3, "outer_reward": 90.0,
+                  "outer_cost": 70.0, "nominal_reward": 200.0, "nominal_cost": 0.0, "low_reward": 80.0,
+                  "high_cost": 90.0, "normalized_reward": 380 / 650},
+}  # fmt: skip
+# blocks.csv rows (updates, cost_branch, constraint_estimate); the first is the initial steps' row.
+BLOCKS = [(0, "", ""), (3000, 1.0, 30.0), (3000, 0.5, 12.0), (1000, 0.0, 8.0), (2000, 0.25, 9.0)]
+# Last 3 blocks with updates, weighted by updates: cost branch (1500 + 0 + 500) / 6000 = 1/3, so a
+# reward-objective share of 2/3; estimate (36000 + 8000 + 18000) / 6000.
+TAIL = (2 / 3, 62_000 / 6000)
+
+
+def write_blocks(run_dir, blocks) -> None:
+    with open(run_dir / "blocks.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(("step", "updates", "constraint_estimate", "cost_branch"))
+        for k, (updates, branch, estimate) in enumerate(blocks):
+            w.writerow((1000 * k, updates, estimate, branch))
+
+
+def test_analysis_matches_the_hand_computed_example(tmp_path):
+    """Per seed, per variant (mean, se over seeds) and against Safe RL, from hand-written runs whose
+    ramu seed 0 also has a blocks.csv and a config.json."""
+    study = {"tasks": [TASK], "algos": ["safe", "ramu"], "seeds": [0, 1], "steps": 10}
+    make_sweep(tmp_path, study, lambda spec: (EPISODES[(spec.algo, spec.seed)], [(1.0, 0.0)]))
+    run = tmp_path / "runs" / "cartpole_swingup__ramu__seed0"
+    write_blocks(run, BLOCKS)
+    (run / "config.json").write_text(json.dumps(RunConfig(TASK, algo="ramu").record()))
+    report([tmp_path])
+    with open(tmp_path / "report" / "analysis.csv") as f:
+        rows = {(r["variant"], r["seed"]): r for r in csv.DictReader(f)}
+    assert list(rows) == [("ramu", "0"), ("ramu", "1"), ("ramu", "mean"), ("ramu", "se"),
+                          ("safe", "0"), ("safe", "1"), ("safe", "mean"), ("safe", "se")]  # fmt: skip
+    for (algo, seed), expected in ANALYSIS.items():
+        for key, value in expected.items():
+            assert float(rows[(algo, str(seed))][key]) == pytest.approx(value, rel=1e-9), (algo, seed, key)
+    ramu0 = rows[("ramu", "0")]
+    assert float(ramu0["reward_share"]) == pytest.approx(TAIL[0]) and float(ramu0["constraint_estimate"]) == pytest.approx(TAIL[1])
+    assert float(ramu0["crpo_budget"]) == pytest.approx(10.0)  # (100 / 1000) / (1 - 0.99)
+    assert rows[("ramu", "1")]["reward_share"] == "" and rows[("ramu", "mean")]["reward_share"] == ""  # no blocks.csv
+    # Means and standard errors over the 2 seeds: outer cost ramu (80, 70) -> 75 +- 5; safe (145, 65) -> 105 +- 40.
+    assert float(rows[("ramu", "mean")]["outer_cost"]) == pytest.approx(75.0)
+    assert float(rows[("ramu", "se")]["outer_cost"]) == pytest.approx(5.0)
+    assert float(rows[("safe", "se")]["outer_cost"]) == pytest.approx(40.0)
+    assert float(rows[("safe", "mean")]["normalized_reward"]) == pytest.approx(1.0)
+    with open(tmp_path / "report" / "comparison.csv") as f:
+        (versus,) = list(csv.DictReader(f))
+    assert (versus["variant"], versus["baseline"]) == ("ramu", "safe")
+    assert float(versus["outer_cost_diff"]) == pytest.approx(-30.0)
+    assert float(versus["outer_cost_se"]) == pytest.approx((5.0**2 + 40.0**2) ** 0.5)
+    assert float(versus["percent_safe_diff"]) == pytest.approx((200 / 3 + 100) / 2 - 200 / 3)
+    assert float(versus["nominal_cost_diff"]) == pytest.approx(-10.0) and float(versus["nominal_cost_se"]) == 0.0
+    assert (versus["seeds_outer_cost_le"], versus["seeds_shared"]) == ("1", "2")  # 80 <= 145, 70 > 65
+    markdown = (tmp_path / "report" / "analysis.md").read_text()
+    assert "| cartpole_swingup | ramu | mean ± se | 83.3 ± 16.7 | 0.692 ± 0.108 |" in markdown
+    # ramu's % safe 83.3 +- 16.7 against safe's 66.7 +- 0 (both seeds 2 of 3)
+    # normalized: ramu 0.692 +- 0.108 minus safe 1 +- 0.154 (seeds 550/650, 750/650)
+    assert "| cartpole_swingup | ramu | safe | 16.7 ± 16.7 | -0.308 ± 0.188 |" in markdown
+
+
+def test_regions_of_the_papers_cartpole_grid():
+    """The 21 test pole lengths: 10 outside the DR range [0.875, 1.125] (0.75-0.85, 1.15-1.25)."""
+    grid = [0.75 + 0.025 * k for k in range(21)]  # not the code's linspace: rounding differs at the range's ends
+    regions = region_values(TASK, grid)
+    expected_outer = [0.75, 0.775, 0.8, 0.825, 0.85, 1.15, 1.175, 1.2, 1.225, 1.25]
+    assert regions["outer"] == pytest.approx(expected_outer)
+    assert regions["nominal"] == pytest.approx([1.0]) and regions["low"] == (0.75,) and regions["high"] == (1.25,)
+    assert region_values("walker_run", [0.1, 0.2, 0.3, 0.45])["outer"] == (0.1, 0.45)  # DR range [0.2, 0.4]
+
+
+def test_crpo_tail_and_mean_and_se_arithmetic():
+    rows = [{"updates": str(u), "cost_branch": str(b), "constraint_estimate": str(e)} for u, b, e in BLOCKS]
+    assert crpo_tail(rows) == pytest.approx(TAIL)
+    assert crpo_tail(rows, n=1) == pytest.approx((0.75, 9.0))
+    assert crpo_tail(rows[:1]) is None and crpo_tail([]) is None
+    assert mean_and_se([1.0, 3.0]) == pytest.approx((2.0, 1.0))  # sd sqrt(2), / sqrt(2)
+    assert mean_and_se([4.0]) == (4.0, None)
+    assert mean_and_se([1.0, None]) == (None, None) and mean_and_se([]) == (None, None)

@@ -35,7 +35,7 @@ LONG_RUNS = RESULTS / "mpo-100k"  # single `ramu train` runs, one folder per see
 @pytest.mark.parametrize("name", COMMITTED)
 def test_committed_summary_is_the_report_of_the_committed_runs(tmp_path, name):
     report([RESULTS / name], tmp_path)
-    for file in ("summary.md", "summary.csv"):
+    for file in ("summary.md", "summary.csv", "analysis.md", "analysis.csv", "comparison.csv"):
         assert (tmp_path / file).read_text() == (RESULTS / name / file).read_text(), file
 
 
