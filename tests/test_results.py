@@ -11,8 +11,11 @@ import statistics
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from deep import envs
+from deep.config import EvalSettings
 from deep.report import load_results, read_evaluation, report
 from deep.study import load_study
 from deep.sweep import study_record, sweep
@@ -55,6 +58,29 @@ def test_committed_runs_are_the_shipped_study_finished_and_without_large_files(n
         assert saved == json.loads(json.dumps(spec.identity())), spec.run_id
     large = [p for p in results.rglob("*") if p.is_file() and p.stat().st_size > 200_000]
     assert not large, f"committed results should be small files only: {large}"
+
+
+@pytest.mark.parametrize("name", COMMITTED)
+def test_committed_runs_trained_their_recorded_length_and_were_evaluated_completely(name):
+    """Each run trained the length its config.json records: the study's, or more where a run was
+    extended (``ramu train --resume --steps``, recorded there and in docs/results.md); its training
+    log has every episode exactly once up to that length and its last block ends there. Its
+    evaluation holds every test environment of its grid (the task's test range, evenly spaced) with
+    the study's number of episodes each."""
+    for run_dir in sorted((RESULTS / name / "runs").iterdir()):
+        spec = json.loads((run_dir / "spec.json").read_text())
+        config = RunConfig.load(run_dir)
+        assert config.steps >= spec["train"]["steps"], run_dir.name
+        with open(run_dir / "episodes.csv", newline="") as f:
+            ends = [int(row["step"]) for row in csv.DictReader(f)]
+        assert ends == list(range(config.episode_steps, config.steps + 1, config.episode_steps)), run_dir.name
+        with open(run_dir / "blocks.csv", newline="") as f:
+            assert int(list(csv.DictReader(f))[-1]["step"]) == config.steps, run_dir.name
+        settings = EvalSettings(**{k: v for k, v in spec["evaluate"].items() if k in ("episodes", "grid", "max_steps")})
+        test = envs.TASKS[config.task].test
+        counts = Counter(value for value, _, _ in read_evaluation(run_dir / "eval" / "evaluation.csv"))
+        assert sorted(counts) == pytest.approx(np.linspace(test.low, test.high, settings.grid)), run_dir.name
+        assert set(counts.values()) == {settings.episodes}, run_dir.name
 
 
 @pytest.mark.parametrize("seed", [0, 1])
