@@ -110,7 +110,7 @@ class RunResult:
     axes: tuple
     budget: float
     evaluation: tuple[tuple[float, float, float], ...]
-    steps: int = 0  # training steps (Figure 3's x range)
+    steps: int = 0  # training steps, config.json's (Figure 3's x range)
     run_dir: Path | None = None
     # From blocks.csv (crpo_tail) and config.json (the budget d); None where the run has no such file.
     crpo_tail: tuple[float, float] | None = None  # (share of reward-objective updates, mean estimate)
@@ -547,13 +547,14 @@ def read_blocks(run_dir: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
-def read_crpo_budget(run_dir: Path) -> float | None:
-    """The budget d the run's CRPO compared its estimates with (as deep/train.py computes it), or None
-    without a config.json."""
-    if not (Path(run_dir) / "config.json").is_file():
-        return None
-    gamma = RunConfig.load(run_dir).hyperparameters().gamma
-    return discounted_budget(envs.SAFETY_BUDGET, envs.EPISODE_STEPS, gamma)
+def read_config(run_dir: Path) -> RunConfig | None:
+    """The run's config.json (None without one, e.g. hand-written test runs)."""
+    return RunConfig.load(run_dir) if (Path(run_dir) / "config.json").is_file() else None
+
+
+def crpo_budget(config: RunConfig) -> float:
+    """The budget d the run's CRPO compared its estimates with, as deep/train.py computes it."""
+    return discounted_budget(envs.SAFETY_BUDGET, envs.EPISODE_STEPS, config.hyperparameters().gamma)
 
 
 def load_results(sweep_dirs: Sequence[Path]) -> list[RunResult]:
@@ -564,11 +565,12 @@ def load_results(sweep_dirs: Sequence[Path]) -> list[RunResult]:
             done = read_json(marker)
             spec = RunSpec.from_identity(done["spec"])
             run_dir = marker.parent
+            config = read_config(run_dir)  # its steps: the study's, or more for a run extended after it
             results.append(RunResult(
                 spec.run_id, spec.task, spec.algo, spec.seed, tuple(spec.axes.items()),
                 budget_for(spec.evaluate.get("max_steps", envs.EPISODE_STEPS)),
-                read_evaluation(run_dir / done["evaluation"]), int(spec.train["steps"]), run_dir,
-                crpo_tail(read_blocks(run_dir)), read_crpo_budget(run_dir),
+                read_evaluation(run_dir / done["evaluation"]), config.steps if config else int(spec.train["steps"]),
+                run_dir, crpo_tail(read_blocks(run_dir)), crpo_budget(config) if config else None,
             ))  # fmt: skip
     return results
 
