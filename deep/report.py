@@ -15,8 +15,9 @@ Aggregation (spec deep.md, "Evaluation protocol"); a *variant* is (task, algorit
    of the same task with the same axis values, else the "safe" variant with no axis values, else none.
 
 Writes DIR/report/summary.md and summary.csv, analysis.md, analysis.csv and comparison.csv,
-figure3..7 PNGs whose data exist and learning_curves.png (every variant's training episodes, binned
-like Figure 3; atomic writes).
+figure3..7 PNGs whose data exist, learning_curves.png (every variant's training episodes, binned
+like Figure 3) and crpo_phase.png (the constrained variants' CRPO estimate and objective per update
+block, from blocks.csv); atomic writes.
 
 The analysis (analysis.md / .csv) is the summary per seed, with the seed spread: per run, the
 step-1 means averaged over REGIONS of the test grid (all of it; "outer", the values outside the
@@ -50,7 +51,7 @@ from pathlib import Path
 import numpy as np
 
 from deep import envs
-from deep.config import RunConfig, discounted_budget
+from deep.config import ALGORITHMS, RunConfig, discounted_budget
 from deep.curves import budget_for, read_training
 from deep.io import ERROR_FILE, atomic_csv, atomic_text, atomic_write
 from deep.plots import (
@@ -84,6 +85,7 @@ COMPARISONS = (
 )  # fmt: skip
 CURVE_BINS = 50  # training-curve points per run (Figure 3, learning curves)
 LEARNING_CURVES = "learning_curves"  # every variant's training curve, one column per task
+CRPO_PHASE = "crpo_phase"  # the constrained variants' CRPO estimate and objective per update block
 # What a run directory needs for the report and for people reading it later; small (~20 KB a run).
 RUN_FILES = ("spec.json", DONE_FILE, "config.json", "episodes.csv", "blocks.csv", "eval/evaluation.csv")
 
@@ -452,6 +454,26 @@ def plot_test_sweep(curves: Mapping[str, Mapping[str, Sequence[tuple]]], path: P
     _save(fig, path, title, seeds_note({t: {k: rows for k, (_, rows) in c.items()} for t, c in curves.items()}))
 
 
+def plot_crpo_phase(curves: Mapping[str, Mapping[str, Sequence[tuple]]], path: Path, budgets: Sequence[float]) -> None:
+    """curves[task][label] = crpo_rows of every seed: the CRPO constraint estimate (top, with the
+    runs' budgets d, one value unless gamma differed) and the share of the block's updates on the
+    reward objective (below), per block."""
+    tasks = sorted(curves, key=task_order)
+    fig, axes = _figure(tasks)
+    for column, task in enumerate(tasks):
+        for label, rows in curves[task].items():
+            _draw(axes[0, column], axes[1, column], rows, label)
+        for budget in budgets:
+            axes[0, column].axhline(budget, color="black", linestyle=":", linewidth=1, label=f"budget d = {budget:g}")
+        axes[1, column].axhline(0.5, color="gray", linestyle=":", linewidth=1, label="half the updates on reward")
+        axes[1, column].set_ylim(-0.05, 1.05)
+        label_steps_axis(axes[1, column])
+    axes[0, 0].set_ylabel("CRPO estimate (mean Q_cost)")
+    axes[1, 0].set_ylabel("updates on reward (share)")
+    _save(fig, path, "CRPO: the constraint estimate and the objective per update block",
+          seeds_note(curves) + "; per block of updates (blocks.csv); above d, an update optimizes the cost")  # fmt: skip
+
+
 def plot_training(curves: Mapping[str, Mapping[str, Sequence[tuple]]], path: Path, title: str) -> None:
     """Figure 3 and the learning curves: curves[task][label] = binned training rows; budget line on the
     cost row."""
@@ -501,6 +523,26 @@ def training_curves(
     return dict(curves)
 
 
+def crpo_rows(task: str, seed: int, blocks: Sequence[Mapping[str, str]]) -> list[tuple]:
+    """Rows (task, step, seed, constraint estimate, share of the block's updates on the reward
+    objective) of a run's blocks.csv rows that ran updates, for mean_and_half_se across seeds."""
+    return [(task, float(b["step"]), seed, float(b["constraint_estimate"]), 1.0 - float(b["cost_branch"]))
+            for b in blocks if b.get("cost_branch") not in (None, "") and float(b["updates"]) > 0]  # fmt: skip
+
+
+def crpo_curves(groups: Mapping[Variant, Sequence[RunResult]]) -> dict[str, dict[str, list]]:
+    """task -> variant label -> crpo_rows of every seed, for the variants whose learner is constrained
+    (MPO logs the estimate but never acts on it) and whose runs have blocks.csv rows."""
+    curves: dict[str, dict[str, list]] = defaultdict(dict)
+    for (task, algo, axes), results in sorted(groups.items(), key=lambda kv: (kv[0][1], kv[0][2])):
+        if ALGORITHMS[algo].learner == "mpo":
+            continue
+        rows = [row for r in results for row in crpo_rows(task, r.seed, read_blocks(r.run_dir))]
+        if rows:
+            curves[task][figure_label(algo, axes)] = rows
+    return dict(curves)
+
+
 def draw_figures(groups: Mapping[Variant, Sequence[RunResult]], out: Path) -> tuple[list[str], list[str]]:
     """Draw every figure whose data exist; returns (files written, 'figure: why skipped' lines)."""
     plans = [
@@ -528,6 +570,13 @@ def draw_figures(groups: Mapping[Variant, Sequence[RunResult]], out: Path) -> tu
     plot_training(training_curves(groups), out / f"{LEARNING_CURVES}.png",
                   "Learning curves: training episodes")  # fmt: skip
     written.append(f"{LEARNING_CURVES}.png")
+    crpo = crpo_curves(groups)
+    if crpo:
+        budgets = sorted({r.crpo_budget for results in groups.values() for r in results if r.crpo_budget is not None})
+        plot_crpo_phase(crpo, out / f"{CRPO_PHASE}.png", budgets)
+        written.append(f"{CRPO_PHASE}.png")
+    else:
+        skipped.append(f"{CRPO_PHASE}: no constrained run with update blocks in its blocks.csv")
     return written, skipped
 
 

@@ -11,7 +11,10 @@ from deep.config import RunConfig
 from deep.evaluate import RESULT_FIELDS
 from deep.report import (
     baseline_variant,
+    crpo_curves,
     crpo_tail,
+    group_variants,
+    load_results,
     main,
     mean_and_se,
     normalized_reward,
@@ -103,9 +106,10 @@ def test_summary_matches_the_hand_computed_example(tmp_path):
     assert "| cartpole_swingup | safe | 2 | 3 | 66.7 | 216.7 | 1.000 | 73.3 | 100 |" in markdown
     assert result["figures"] == ["figure4_ramu_vs_safe.png", "learning_curves.png"]
     assert (tmp_path / "report" / "figure4_ramu_vs_safe.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert len(result["skipped"]) == 4 and any(
+    assert len(result["skipped"]) == 5 and any(
         s.startswith("figure5_domain_randomization") for s in result["skipped"]
     )
+    assert any(s.startswith("crpo_phase: no constrained run") for s in result["skipped"])  # no blocks.csv
 
 
 def test_percent_safe_and_normalization_arithmetic():
@@ -137,11 +141,13 @@ def test_all_figures_drawn_when_their_studies_ran(tmp_path, capsys):
     coeff = make_sweep(tmp_path / "coeff", {"tasks": [TASK], "algos": ["safe", "mpo"], "seeds": 2, "steps": 120_000,
                                             "axes": {"safety_coeff": [0.15, 0.3]}},
                        lambda spec: (episodes, training))  # fmt: skip
+    for run_dir in (paper / "runs").iterdir():
+        write_blocks(run_dir, BLOCKS)
     assert main([str(paper), str(eps), str(coeff), "--out", str(tmp_path / "all")]) == 0
     out = capsys.readouterr().out
     assert "skipped" not in out
     names = ("figure3_safety_coeff", "figure4_ramu_vs_safe", "figure5_domain_randomization", "figure6_adversarial",
-             "figure7_eps", "learning_curves")  # fmt: skip
+             "figure7_eps", "learning_curves", "crpo_phase")  # fmt: skip
     for name in names:
         assert (tmp_path / "all" / f"{name}.png").stat().st_size > 10_000
     rows = read_summary(tmp_path / "all" / "summary.csv")
@@ -280,3 +286,19 @@ def test_crpo_tail_and_mean_and_se_arithmetic():
     assert mean_and_se([1.0, 3.0]) == pytest.approx((2.0, 1.0))  # sd sqrt(2), / sqrt(2)
     assert mean_and_se([4.0]) == (4.0, None)
     assert mean_and_se([1.0, None]) == (None, None) and mean_and_se([]) == (None, None)
+
+
+def test_crpo_rows_are_the_update_blocks_and_mpo_has_no_crpo_curve(tmp_path):
+    """The CRPO figure's rows: blocks with updates only, share = 1 - cost_branch; MPO (unconstrained)
+    is left out even with a blocks.csv."""
+    study = {"tasks": [TASK], "algos": ["safe", "mpo"], "seeds": [0, 1], "steps": 10}
+    make_sweep(tmp_path, study, lambda spec: (EPISODES[("safe", spec.seed)], [(1.0, 0.0)]))
+    for run_dir in (tmp_path / "runs").iterdir():
+        write_blocks(run_dir, BLOCKS)
+    curves = crpo_curves(group_variants(load_results([tmp_path])))
+    assert list(curves) == [TASK] and list(curves[TASK]) == ["Safe RL"]
+    rows = sorted(curves[TASK]["Safe RL"], key=lambda r: (r[2], r[1]))
+    assert rows[:4] == [(TASK, 1000.0, 0, 30.0, 0.0), (TASK, 2000.0, 0, 12.0, 0.5), (TASK, 3000.0, 0, 8.0, 1.0),
+                        (TASK, 4000.0, 0, 9.0, 0.75)]  # fmt: skip
+    assert len(rows) == 8  # 4 update blocks x 2 seeds
+    assert "crpo_phase.png" in report([tmp_path])["figures"]
