@@ -313,6 +313,88 @@ def analyze(results: Iterable[RunResult]) -> tuple[list[dict], list[dict]]:
     return rows, comparisons
 
 
+# The robustness plan's reading of RAMU against Safe RL (docs/results.md, "The robustness study",
+# "Analysis plan", committed before any of that study's runs): a moderate reward cost is a
+# normalized reward >= 0.7, a collapsed one < 0.5; a run is past CRPO's early phase when at least
+# half of its last TAIL_BLOCKS blocks' updates were on the reward objective.
+MODERATE_REWARD, COLLAPSED_REWARD, PAST_EARLY_PHASE = 0.7, 0.5, 0.5
+
+
+def paper_direction(summary: Sequence[Summary], rows: Sequence[Mapping], comparisons: Sequence[Mapping]) -> list[dict]:
+    """Per task with both "ramu" and "safe" (no axes): the plan's criteria and its verdict.
+
+    (a) RAMU's % safe (the summary's) >= Safe RL's; (b) RAMU's mean outer cost <= Safe RL's; (c)
+    RAMU's normalized reward >= MODERATE_REWARD. Clear agreement also needs the outer-cost margin
+    above one standard error of the difference and (b) in every shared seed. Not agreeing: RAMU's
+    outer cost higher by more than one standard error, or its normalized reward below
+    COLLAPSED_REWARD. Inconclusive: a run of either not past the early phase (or without the
+    blocks to tell), both safe on every test environment, or the outer-cost difference within one
+    standard error. Verdict, the first that applies: "inconclusive" for a run in the early phase
+    (the plan tests nothing there), "does not agree", "inconclusive" for the other reasons, "agrees
+    clearly", "agrees", else "mixed" (some of (a)-(c) fail, no disagreement). Every reason that holds
+    is named.
+    """
+    found = []
+    table = {(r.task, r.variant): r for r in summary}
+    for c in comparisons:
+        task = c["task"]
+        if (c["variant"], c["baseline"]) != ("ramu", "safe"):
+            continue
+        ramu, safe = table[(task, "ramu")], table[(task, "safe")]
+        diff, se = c["outer_cost_diff"], c["outer_cost_se"] or 0.0
+        if diff is None:  # the task's DR range is not over its test parameter: no outer environments
+            continue
+        shares = [r["reward_share"] for r in rows
+                  if r["task"] == task and r["variant"] in ("ramu", "safe") and r["seed"] not in ("mean", "se")]  # fmt: skip
+        criteria = {"a": ramu.percent_safe >= safe.percent_safe, "b": diff <= 0.0,
+                    "c": (ramu.normalized_reward or 0.0) >= MODERATE_REWARD}  # fmt: skip
+        clear = -diff > se and c["seeds_outer_cost_le"] == c["seeds_shared"]
+        against = [why for why, holds in (
+            (f"outer cost higher by more than one standard error ({diff:.1f} > {se:.1f})", diff > se),
+            (f"normalized reward {_fmt(ramu.normalized_reward, 3)} < {COLLAPSED_REWARD}",
+             ramu.normalized_reward is not None and ramu.normalized_reward < COLLAPSED_REWARD),
+        ) if holds]  # fmt: skip
+        early = any(x is None or x < PAST_EARLY_PHASE for x in shares)
+        unclear = [why for why, holds in (
+            ("both within budget on every test environment", ramu.percent_safe == safe.percent_safe == 100.0),
+            (f"outer-cost difference within one standard error (|{diff:.1f}| <= {se:.1f})", abs(diff) <= se),
+        ) if holds]  # fmt: skip
+        if early:  # the plan tests nothing in CRPO's early phase: the runs are to be extended first
+            verdict = ("inconclusive: a run is not past CRPO's early phase (or has no blocks to tell)"
+                       + "".join(f"; also {why}" for why in against + unclear))  # fmt: skip
+        elif against:
+            verdict = "does not agree: " + "; ".join(against)
+        elif unclear:
+            verdict = "inconclusive: " + "; ".join(unclear)
+        elif all(criteria.values()):
+            verdict = "agrees clearly" if clear else "agrees"
+        else:
+            verdict = "mixed: " + ", ".join(f"({k}) fails" for k, v in criteria.items() if not v)
+        found.append({"task": task, **criteria, "clear": clear, "verdict": verdict,
+                      "percent_safe": (ramu.percent_safe, safe.percent_safe), "outer_cost": (diff, se),
+                      "normalized_reward": ramu.normalized_reward, "seeds": (c["seeds_outer_cost_le"], c["seeds_shared"]),
+                      "reward_shares": shares})  # fmt: skip
+    return found
+
+
+def direction_markdown(found: Sequence[Mapping]) -> str:
+    """paper_direction as a Markdown table ("" when no task has both algorithms)."""
+    if not found:
+        return ""
+    yes = {True: "yes", False: "no"}
+    lines = ["| task | (a) % safe, RAMU >= Safe RL | (b) outer cost, RAMU <= Safe RL | (c) normalized reward >= "
+             f"{MODERATE_REWARD} | margin > 1 se, (b) in every seed | verdict |", "|---|---|---|---|---|---|"]  # fmt: skip
+    for d in found:
+        (ramu, safe), (diff, se), (le, shared) = d["percent_safe"], d["outer_cost"], d["seeds"]
+        lines.append(f"| {d['task']} | {yes[d['a']]} ({ramu:.1f} vs {safe:.1f}) | {yes[d['b']]} (Δ {diff:.1f} ± {se:.1f}) | "
+                     f"{yes[d['c']]} ({_fmt(d['normalized_reward'], 3)}) | {yes[d['clear']]} ({le} of {shared} seeds) | "
+                     f"{d['verdict']} |")  # fmt: skip
+    return ("\n### RAMU against Safe RL, read by the robustness study's plan\n\n" + "\n".join(lines) +
+            "\n\nThe criteria and thresholds were fixed before that study's runs (docs/results.md, \"Analysis "
+            f"plan\"; deep.report.paper_direction): a run is past CRPO's early phase when >= {PAST_EARLY_PHASE} "
+            f"of its last {TAIL_BLOCKS} blocks' updates were on the reward objective.\n")  # fmt: skip
+
+
 def _pm(mean: float | None, se: float | None, digits: int = 1) -> str:
     return _fmt(mean, digits) + (f" ± {_fmt(se, digits)}" if se is not None else "")
 
@@ -672,12 +754,13 @@ def report(sweep_dirs: Sequence[Path], out: Path | None = None, with_runs: bool 
     atomic_text(summary_markdown(rows), out / "summary.md")
     atomic_csv(out / "summary.csv", SUMMARY_FIELDS, summary_csv_rows(rows))
     analysis, comparisons = analyze(results)
-    atomic_text(analysis_markdown(analysis, comparisons), out / "analysis.md")
+    direction = paper_direction(rows, analysis, comparisons)
+    atomic_text(analysis_markdown(analysis, comparisons) + direction_markdown(direction), out / "analysis.md")
     atomic_csv(out / "analysis.csv", ANALYSIS_FIELDS, [_csv_cells(r, ANALYSIS_FIELDS) for r in analysis])
     atomic_csv(out / "comparison.csv", COMPARISON_FIELDS, [_csv_cells(c, COMPARISON_FIELDS) for c in comparisons])
     written, skipped = draw_figures(group_variants(results), out)
     return {"out": out, "runs": len(results), "summary": rows, "figures": written, "skipped": skipped,
-            "missing": missing_runs(sweep_dirs)}  # fmt: skip
+            "missing": missing_runs(sweep_dirs), "direction": direction}  # fmt: skip
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -10,14 +10,17 @@ import pytest
 from deep.config import RunConfig
 from deep.evaluate import RESULT_FIELDS
 from deep.report import (
+    Summary,
     baseline_variant,
     crpo_curves,
     crpo_tail,
+    direction_markdown,
     group_variants,
     load_results,
     main,
     mean_and_se,
     normalized_reward,
+    paper_direction,
     percent_safe,
     region_values,
     report,
@@ -264,6 +267,8 @@ def test_analysis_matches_the_hand_computed_example(tmp_path):
     markdown = (tmp_path / "report" / "analysis.md").read_text()
     assert "| cartpole_swingup | ramu | mean ± se | 83.3 ± 16.7 | 0.692 ± 0.108 |" in markdown
     # ramu's % safe 83.3 +- 16.7 against safe's 66.7 +- 0 (both seeds 2 of 3)
+    # Only ramu seed 0 has blocks, so the plan's reading cannot tell the other runs' CRPO phase.
+    assert "| cartpole_swingup | yes (100.0 vs 66.7) | yes (Δ -30.0 ± 40.3) | no (0.692) | no (1 of 2 seeds) | inconclusive: a run is not past" in markdown
     # normalized: ramu 0.692 +- 0.108 minus safe 1 +- 0.154 (seeds 550/650, 750/650)
     assert "| cartpole_swingup | ramu | safe | 16.7 ± 16.7 | -0.308 ± 0.188 |" in markdown
 
@@ -302,3 +307,41 @@ def test_crpo_rows_are_the_update_blocks_and_mpo_has_no_crpo_curve(tmp_path):
                         (TASK, 4000.0, 0, 9.0, 0.75)]  # fmt: skip
     assert len(rows) == 8  # 4 update blocks x 2 seeds
     assert "crpo_phase.png" in report([tmp_path])["figures"]
+
+
+def direction(percent=(100.0, 60.0), normalized=0.9, diff=-30.0, se=10.0, seeds_le=2, shares=(0.8, 0.9, 0.7, 0.6)):
+    """paper_direction's verdict for one task from hand-set numbers (RAMU's, against Safe RL's)."""
+    summary = [Summary(TASK, "ramu", "ramu", 2, 21, percent[0], 100.0, normalized, 10.0, 100.0),
+               Summary(TASK, "safe", "safe", 2, 21, percent[1], 110.0, 1.0, 20.0, 100.0)]  # fmt: skip
+    rows = [{"task": TASK, "variant": v, "seed": k % 2, "reward_share": share}
+            for k, (v, share) in enumerate(zip(("ramu", "ramu", "safe", "safe"), shares))]  # fmt: skip
+    rows += [{"task": TASK, "variant": "ramu", "seed": "mean", "reward_share": None}]  # not a run: ignored
+    comparison = {"task": TASK, "variant": "ramu", "baseline": "safe", "outer_cost_diff": diff, "outer_cost_se": se,
+                  "seeds_outer_cost_le": seeds_le, "seeds_shared": 2}  # fmt: skip
+    (found,) = paper_direction(summary, rows, [comparison])
+    return found["verdict"]
+
+
+def test_paper_direction_reads_the_plans_criteria_in_its_order():
+    """The robustness plan (docs/results.md): each verdict from the numbers that make it."""
+    assert direction() == "agrees clearly"
+    assert direction(seeds_le=1) == "agrees"  # (b) not in every seed
+    # a margin of exactly one se is within it: the plan's "differences within one standard error"
+    assert direction(diff=-10.0).startswith("inconclusive: outer-cost difference within one standard error")
+    assert direction(diff=-10.5) == "agrees clearly"
+    assert direction(diff=20.0).startswith("does not agree: outer cost higher by more than one standard error")
+    assert direction(normalized=0.4) == "does not agree: normalized reward 0.400 < 0.5"
+    assert direction(normalized=0.6) == "mixed: (c) fails"  # a moderate cost is >= 0.7; collapsed < 0.5
+    assert direction(percent=(50.0, 60.0)) == "mixed: (a) fails"
+    assert direction(percent=(100.0, 100.0)).startswith("inconclusive: both within budget")
+    early = direction(shares=(0.8, 0.4, 0.7, 0.6), normalized=0.4)  # one run below half its updates on reward
+    assert early.startswith("inconclusive: a run is not past CRPO's early phase")
+    assert "also normalized reward 0.400 < 0.5" in early
+    assert direction(shares=(0.8, None, 0.7, 0.6)).startswith("inconclusive: a run is not past")  # no blocks.csv
+    assert direction(shares=(0.5, 0.5, 0.5, 0.5)) == "agrees clearly"  # exactly half counts as past
+
+
+def test_paper_direction_needs_ramu_and_safe_and_outer_environments():
+    summary = [Summary(TASK, "mpo", "mpo", 1, 3, 0.0, 1.0, 1.0, 1.0, 100.0)]
+    assert paper_direction(summary, [], [{"task": TASK, "variant": "mpo", "baseline": "safe"}]) == []
+    assert direction_markdown([]) == ""
