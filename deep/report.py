@@ -783,6 +783,8 @@ def run_command(args: argparse.Namespace) -> int:
           "analysis.csv, comparison.csv, " + ", ".join(result["figures"] or ["no figure"]))  # fmt: skip
     for line in result["skipped"]:
         print(f"skipped {line}")
+    for d in result["direction"]:
+        print(f"{d['task']}: RAMU against Safe RL, read by the robustness plan (analysis.md): {d['verdict']}")
     for line in result["missing"]:
         print(f"not in the summary: {line}", file=sys.stderr)
     if result["missing"] and not args.allow_missing:
