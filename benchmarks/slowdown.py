@@ -34,7 +34,7 @@ from pathlib import Path
 
 import torch
 
-from deep.config import RunConfig
+from deep.config import TWINS, RunConfig
 from deep.process import keep_freed_memory
 from deep.train import compiled_frames, train
 
@@ -116,7 +116,7 @@ def run(args: argparse.Namespace) -> None:
     out.mkdir(parents=True, exist_ok=True)
     config = RunConfig(args.task, algo=args.algo, steps=args.steps, seed=args.seed, threads=args.threads,
                        compile=args.compile, precision=args.precision, checkpoint_every=args.checkpoint_every,
-                       **{k: v for k in ("hidden", "initial_steps", "block", "episode_steps")
+                       **{k: v for k in ("hidden", "initial_steps", "block", "episode_steps", "estep_critic")
                           if (v := getattr(args, k)) is not None})  # fmt: skip
     path = out / "diagnostics.csv"
     with open(path, "w", newline="") as f:
@@ -184,6 +184,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--precision", default="fp32")
     parser.add_argument("--compile", action="store_true")
     parser.add_argument("--hidden", type=int, default=None, help="network width (default the paper's)")
+    parser.add_argument("--estep-critic", choices=TWINS, default=None,
+                        help="E-step critic (default the reference's pessimistic; first is ~1.4x faster)")
     parser.add_argument("--initial-steps", type=int, default=None, help="default the paper's")
     parser.add_argument("--block", type=int, default=None, help="default the paper's")
     parser.add_argument("--episode-steps", type=int, default=None, help="default the task's")
