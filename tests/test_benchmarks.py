@@ -20,8 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
     [
         ("tabular.py", ["--quick"], ["memory bandwidth", "sparse S=10000", "per-pair mu"]),
         ("envs.py", ["--repeats", "1", "--tasks", "cartpole_swingup"], ["cartpole_swingup", "cached perturbation switch"]),
-        ("stacking.py", ["--members", "1", "2", "--steps", "300", "--initial-steps", "100", "--block", "100", "--quick",
-                         "--task", "cartpole_swingup", "--precision", "fp32"], ["K = 1", "K = 2", "RSS"]),
+        ("stacking.py", ["--members", "1", "2", "--steps", "300", "--initial-steps", "100", "--block", "100", "--quick"], ["K = 1", "K = 2", "RSS"]),
         ("learner.py", ["--repeats", "1", "--updates", "2", "--steps", "100", "--floor"], ["ramu fp32 pessimistic updates/s", "ramu bf16 pessimistic updates/s", "collect steps/s", "floor ramu fp32 pessimistic:"]),
         ("placement.py", ["--runs", "2", "--updates", "10", "--small", "--only", "stacked"],  # the rule: test_sweep.py
          ["N = 2: stacked", "placement: 1 process(es)", "up to 2 seed(s)"]),
