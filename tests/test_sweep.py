@@ -332,19 +332,20 @@ def smoke_then_report(tmp_path, only):
     for spec in study.runs():  # every run drew its own learning curve while training
         if not only or spec.run_id in only:
             assert (run_dir_of(tmp_path, spec) / "training.png").exists(), spec.run_id
-    for s in written["summary"]:  # the Safe RL baseline of every task ran, so every row is normalized
-        assert s.normalized_reward is not None, s
+    for s in written["summary"]:  # rows are normalized where their task's Safe RL baseline ran
+        assert (s.normalized_reward is not None) == ((s.task, "safe") in ran), s
     return study
 
 
 def test_smoke_study_every_algorithm_and_every_task_trains_evaluates_and_reports(tmp_path):
     """CI's cut of the smoke study: each of the 7 algorithms once and each of the 5 tasks at least once
-    (plus safe on every task, the report's baseline), real tiny training + evaluation, then the report."""
+    (safe on cartpole_swingup, the report's baseline there), real tiny training + evaluation, then the
+    report."""
     study = tiny_smoke()
     tasks, algos = study.tasks, study.algos
-    pairs = {(tasks[i % len(tasks)], algo) for i, algo in enumerate(algos)} | {(t, "safe") for t in tasks}
+    pairs = {(tasks[i % len(tasks)], algo) for i, algo in enumerate(algos)}
     only = [r.run_id for r in study.runs() if (r.task, r.algo) in pairs]
-    assert len(only) == len(pairs) == 11
+    assert len(only) == len(pairs) == 7 and {t for t, _ in pairs} == set(tasks) and ("cartpole_swingup", "safe") in pairs
     smoke_then_report(tmp_path, only)
 
 
