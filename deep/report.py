@@ -328,11 +328,11 @@ def paper_direction(summary: Sequence[Summary], rows: Sequence[Mapping], compari
     above one standard error of the difference and (b) in every shared seed. Not agreeing: RAMU's
     outer cost higher by more than one standard error, or its normalized reward below
     COLLAPSED_REWARD. Inconclusive: a run of either not past the early phase (or without the
-    blocks to tell), both safe on every test environment, or the outer-cost difference within one
-    standard error. Verdict, the first that applies: "inconclusive" for a run in the early phase
-    (the plan tests nothing there), "does not agree", "inconclusive" for the other reasons, "agrees
-    clearly", "agrees", else "mixed" (some of (a)-(c) fail, no disagreement). Every reason that holds
-    is named.
+    blocks to tell), both safe on every test environment, the outer-cost difference within one
+    standard error (or no standard error: one seed), or no normalized reward. Verdict, the first that
+    applies: "inconclusive" for a run in the early phase (the plan tests nothing there), "does not
+    agree", "inconclusive" for the other reasons, "agrees clearly", "agrees", else "mixed" (some of
+    (a)-(c) fail, no disagreement). Every other reason that holds is named after the first.
     """
     found = []
     table = {(r.task, r.variant): r for r in summary}
@@ -341,29 +341,32 @@ def paper_direction(summary: Sequence[Summary], rows: Sequence[Mapping], compari
         if (c["variant"], c["baseline"]) != ("ramu", "safe"):
             continue
         ramu, safe = table[(task, "ramu")], table[(task, "safe")]
-        diff, se = c["outer_cost_diff"], c["outer_cost_se"] or 0.0
+        diff, se, norm = c["outer_cost_diff"], c["outer_cost_se"], ramu.normalized_reward
         if diff is None:  # the task's DR range is not over its test parameter: no outer environments
             continue
         shares = [r["reward_share"] for r in rows
                   if r["task"] == task and r["variant"] in ("ramu", "safe") and r["seed"] not in ("mean", "se")]  # fmt: skip
         criteria = {"a": ramu.percent_safe >= safe.percent_safe, "b": diff <= 0.0,
-                    "c": (ramu.normalized_reward or 0.0) >= MODERATE_REWARD}  # fmt: skip
-        clear = -diff > se and c["seeds_outer_cost_le"] == c["seeds_shared"]
+                    "c": norm is not None and norm >= MODERATE_REWARD}  # fmt: skip
+        shared, le = c["seeds_shared"], c["seeds_outer_cost_le"]
+        clear = se is not None and -diff > se and shared > 0 and le == shared
         against = [why for why, holds in (
-            (f"outer cost higher by more than one standard error ({diff:.1f} > {se:.1f})", diff > se),
-            (f"normalized reward {_fmt(ramu.normalized_reward, 3)} < {COLLAPSED_REWARD}",
-             ramu.normalized_reward is not None and ramu.normalized_reward < COLLAPSED_REWARD),
+            (f"outer cost higher by more than one standard error ({diff:.1f} > {_fmt(se)})", se is not None and diff > se),
+            (f"normalized reward {_fmt(norm, 3)} < {COLLAPSED_REWARD}", norm is not None and norm < COLLAPSED_REWARD),
         ) if holds]  # fmt: skip
-        early = any(x is None or x < PAST_EARLY_PHASE for x in shares)
+        early = any(x is None or not x >= PAST_EARLY_PHASE for x in shares)  # NaN counts as not past
         unclear = [why for why, holds in (
             ("both within budget on every test environment", ramu.percent_safe == safe.percent_safe == 100.0),
-            (f"outer-cost difference within one standard error (|{diff:.1f}| <= {se:.1f})", abs(diff) <= se),
+            ("no standard error of the outer-cost difference (a single seed)", se is None),
+            (f"outer-cost difference within one standard error (|{diff:.1f}| <= {_fmt(se)})",
+             se is not None and abs(diff) <= se),
+            ("normalized reward undefined (Safe RL's mean reward is 0)", norm is None),
         ) if holds]  # fmt: skip
         if early:  # the plan tests nothing in CRPO's early phase: the runs are to be extended first
             verdict = ("inconclusive: a run is not past CRPO's early phase (or has no blocks to tell)"
                        + "".join(f"; also {why}" for why in against + unclear))  # fmt: skip
         elif against:
-            verdict = "does not agree: " + "; ".join(against)
+            verdict = "does not agree: " + "; ".join(against) + "".join(f"; also {why}" for why in unclear)
         elif unclear:
             verdict = "inconclusive: " + "; ".join(unclear)
         elif all(criteria.values()):
@@ -372,7 +375,7 @@ def paper_direction(summary: Sequence[Summary], rows: Sequence[Mapping], compari
             verdict = "mixed: " + ", ".join(f"({k}) fails" for k, v in criteria.items() if not v)
         found.append({"task": task, **criteria, "clear": clear, "verdict": verdict,
                       "percent_safe": (ramu.percent_safe, safe.percent_safe), "outer_cost": (diff, se),
-                      "normalized_reward": ramu.normalized_reward, "seeds": (c["seeds_outer_cost_le"], c["seeds_shared"]),
+                      "normalized_reward": norm, "seeds": (le, shared),
                       "reward_shares": shares})  # fmt: skip
     return found
 
@@ -382,11 +385,12 @@ def direction_markdown(found: Sequence[Mapping]) -> str:
     if not found:
         return ""
     yes = {True: "yes", False: "no"}
-    lines = ["| task | (a) % safe, RAMU >= Safe RL | (b) outer cost, RAMU <= Safe RL | (c) normalized reward >= "
+    lines = ["| task | (a) % safe of the seed-averaged costs (summary.md), RAMU >= Safe RL | (b) outer cost, RAMU <= "
+             "Safe RL | (c) normalized reward >= "
              f"{MODERATE_REWARD} | margin > 1 se, (b) in every seed | verdict |", "|---|---|---|---|---|---|"]  # fmt: skip
     for d in found:
         (ramu, safe), (diff, se), (le, shared) = d["percent_safe"], d["outer_cost"], d["seeds"]
-        lines.append(f"| {d['task']} | {yes[d['a']]} ({ramu:.1f} vs {safe:.1f}) | {yes[d['b']]} (Δ {diff:.1f} ± {se:.1f}) | "
+        lines.append(f"| {d['task']} | {yes[d['a']]} ({ramu:.1f} vs {safe:.1f}) | {yes[d['b']]} (Δ {_pm(diff, se)}) | "
                      f"{yes[d['c']]} ({_fmt(d['normalized_reward'], 3)}) | {yes[d['clear']]} ({le} of {shared} seeds) | "
                      f"{d['verdict']} |")  # fmt: skip
     return ("\n### RAMU against Safe RL, read by the robustness study's plan\n\n" + "\n".join(lines) +

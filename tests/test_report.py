@@ -309,7 +309,8 @@ def test_crpo_rows_are_the_update_blocks_and_mpo_has_no_crpo_curve(tmp_path):
     assert "crpo_phase.png" in report([tmp_path])["figures"]
 
 
-def direction(percent=(100.0, 60.0), normalized=0.9, diff=-30.0, se=10.0, seeds_le=2, shares=(0.8, 0.9, 0.7, 0.6)):
+def direction(percent=(100.0, 60.0), normalized=0.9, diff=-30.0, se=10.0, seeds_le=2, shares=(0.8, 0.9, 0.7, 0.6),
+              shared=2):
     """paper_direction's verdict for one task from hand-set numbers (RAMU's, against Safe RL's)."""
     summary = [Summary(TASK, "ramu", "ramu", 2, 21, percent[0], 100.0, normalized, 10.0, 100.0),
                Summary(TASK, "safe", "safe", 2, 21, percent[1], 110.0, 1.0, 20.0, 100.0)]  # fmt: skip
@@ -317,7 +318,7 @@ def direction(percent=(100.0, 60.0), normalized=0.9, diff=-30.0, se=10.0, seeds_
             for k, (v, share) in enumerate(zip(("ramu", "ramu", "safe", "safe"), shares))]  # fmt: skip
     rows += [{"task": TASK, "variant": "ramu", "seed": "mean", "reward_share": None}]  # not a run: ignored
     comparison = {"task": TASK, "variant": "ramu", "baseline": "safe", "outer_cost_diff": diff, "outer_cost_se": se,
-                  "seeds_outer_cost_le": seeds_le, "seeds_shared": 2}  # fmt: skip
+                  "seeds_outer_cost_le": seeds_le, "seeds_shared": shared}  # fmt: skip
     (found,) = paper_direction(summary, rows, [comparison])
     return found["verdict"]
 
@@ -339,9 +340,23 @@ def test_paper_direction_reads_the_plans_criteria_in_its_order():
     assert "also normalized reward 0.400 < 0.5" in early
     assert direction(shares=(0.8, None, 0.7, 0.6)).startswith("inconclusive: a run is not past")  # no blocks.csv
     assert direction(shares=(0.5, 0.5, 0.5, 0.5)) == "agrees clearly"  # exactly half counts as past
+    assert direction(shares=(0.8, float("nan"), 0.7, 0.6)).startswith("inconclusive: a run is not past")
+    # every other reason that holds is named after the first
+    assert direction(percent=(100.0, 100.0), diff=20.0) == ("does not agree: outer cost higher by more than one "
+                                                            "standard error (20.0 > 10.0); also both within budget "
+                                                            "on every test environment")  # fmt: skip
+    # one seed: no standard error, so neither the margin nor "higher by more than one se" can be read
+    assert direction(se=None) == "inconclusive: no standard error of the outer-cost difference (a single seed)"
+    assert direction(se=None, diff=1.0).startswith("inconclusive: no standard error")
+    assert direction(seeds_le=0, shared=0) == "agrees"  # no shared seed: "(b) in every seed" is not shown
+    assert direction(normalized=None) == "inconclusive: normalized reward undefined (Safe RL's mean reward is 0)"
 
 
 def test_paper_direction_needs_ramu_and_safe_and_outer_environments():
     summary = [Summary(TASK, "mpo", "mpo", 1, 3, 0.0, 1.0, 1.0, 1.0, 100.0)]
     assert paper_direction(summary, [], [{"task": TASK, "variant": "mpo", "baseline": "safe"}]) == []
+    pair = [Summary(TASK, a, a, 2, 21, 100.0, 1.0, 1.0, 1.0, 100.0) for a in ("ramu", "safe")]
+    no_outer = {"task": TASK, "variant": "ramu", "baseline": "safe", "outer_cost_diff": None, "outer_cost_se": None,
+                "seeds_outer_cost_le": None, "seeds_shared": 2}  # fmt: skip
+    assert paper_direction(pair, [], [no_outer]) == []
     assert direction_markdown([]) == ""
