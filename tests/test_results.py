@@ -64,7 +64,7 @@ def test_committed_runs_are_the_shipped_study_finished_and_without_large_files(n
 def test_committed_runs_trained_their_recorded_length_and_were_evaluated_completely(name):
     """Each run trained the length its config.json records: the study's, or more where a run was
     extended (``ramu train --resume --steps``, recorded there and in docs/results.md); its training
-    log has every episode exactly once up to that length and its last block ends there. Its
+    log has every episode exactly once up to that length, and its blocks.csv every block. Its
     evaluation holds every test environment of its grid (the task's test range, evenly spaced) with
     the study's number of episodes each."""
     for run_dir in sorted((RESULTS / name / "runs").iterdir()):
@@ -74,8 +74,9 @@ def test_committed_runs_trained_their_recorded_length_and_were_evaluated_complet
         with open(run_dir / "episodes.csv", newline="") as f:
             ends = [int(row["step"]) for row in csv.DictReader(f)]
         assert ends == list(range(config.episode_steps, config.steps + 1, config.episode_steps)), run_dir.name
-        with open(run_dir / "blocks.csv", newline="") as f:
-            assert int(list(csv.DictReader(f))[-1]["step"]) == config.steps, run_dir.name
+        with open(run_dir / "blocks.csv", newline="") as f:  # the initial steps, then every block once
+            blocks = [int(row["step"]) for row in csv.DictReader(f)]
+        assert blocks == list(range(config.initial_steps, config.steps + 1, config.block)), run_dir.name
         settings = EvalSettings(**{k: v for k, v in spec["evaluate"].items() if k in ("episodes", "grid", "max_steps")})
         test = envs.TASKS[config.task].test
         counts = Counter(value for value, _, _ in read_evaluation(run_dir / "eval" / "evaluation.csv"))
