@@ -76,7 +76,8 @@ def test_committed_runs_trained_their_recorded_length_and_were_evaluated_complet
         assert ends == list(range(config.episode_steps, config.steps + 1, config.episode_steps)), run_dir.name
         with open(run_dir / "blocks.csv", newline="") as f:  # the initial steps, then every block once
             blocks = [int(row["step"]) for row in csv.DictReader(f)]
-        assert blocks == list(range(config.initial_steps, config.steps + 1, config.block)), run_dir.name
+        schedule = list(range(config.initial_steps, config.steps + 1, config.block))
+        assert blocks == schedule + ([config.steps] if schedule[-1] != config.steps else []), run_dir.name  # a short last block
         settings = EvalSettings(**{k: v for k, v in spec["evaluate"].items() if k in ("episodes", "grid", "max_steps")})
         test = envs.TASKS[config.task].test
         counts = Counter(value for value, _, _ in read_evaluation(run_dir / "eval" / "evaluation.csv"))
