@@ -83,6 +83,10 @@ COMPARISONS = (
      ("dr", "dr-ood")),
     ("figure6_adversarial", "Figure 6: RAMU vs adversarial RL", ("ramu", "adv"), ("adv",)),
 )  # fmt: skip
+# Figures that shade the task's in-distribution DR range: DR's training range in Figure 5; in Figure 4
+# the boundary of the "outer" test environments of the analysis.
+RANGE_LABELS = {"figure4_ramu_vs_safe": "DR in-distribution range (outer: outside it)",
+                "figure5_domain_randomization": "DR training range (in-distribution)"}  # fmt: skip
 CURVE_BINS = 50  # training-curve points per run (Figure 3, learning curves)
 LEARNING_CURVES = "learning_curves"  # every variant's training curve, one column per task
 CRPO_PHASE = "crpo_phase"  # the constrained variants' CRPO estimate and objective per update block
@@ -522,8 +526,9 @@ def _save(fig, path: Path, suptitle: str, note: str) -> None:
 
 
 def plot_test_sweep(curves: Mapping[str, Mapping[str, Sequence[tuple]]], path: Path, title: str,
-                    shade_training_range: bool = False) -> None:  # fmt: skip
-    """Figures 4-7: curves[task][label] = seed rows; one column per task, nominal and budget lines."""
+                    range_label: str | None = None) -> None:  # fmt: skip
+    """Figures 4-7: curves[task][label] = seed rows; one column per task, nominal and budget lines;
+    with ``range_label``, the task's in-distribution DR range shaded under that legend entry."""
     tasks = sorted(curves, key=task_order)
     fig, axes = _figure(tasks)
     for column, task in enumerate(tasks):
@@ -531,10 +536,10 @@ def plot_test_sweep(curves: Mapping[str, Mapping[str, Sequence[tuple]]], path: P
         for label, (_, rows) in curves[task].items():
             _draw(axes[0, column], axes[1, column], rows, label)
         draw_nominal(axes[:, column], spec.test.parameter, spec.test.nominal)
-        if shade_training_range and spec.dr_in.parameter == spec.test.parameter:
+        if range_label and spec.dr_in.parameter == spec.test.parameter:
             for row, ax in enumerate(axes[:, column]):
                 ax.axvspan(spec.dr_in.low, spec.dr_in.high, color="gray", alpha=0.12, linewidth=0,
-                           label="training range" if row == 0 else None)  # fmt: skip
+                           label=range_label if row == 0 else None)  # fmt: skip
         draw_budget(axes[1, column], min(budget for budget, _ in curves[task].values()))
         axes[1, column].set_xlabel(parameter_label(spec.test.parameter))
     _save(fig, path, title, seeds_note({t: {k: rows for k, (_, rows) in c.items()} for t, c in curves.items()}))
@@ -632,16 +637,16 @@ def crpo_curves(groups: Mapping[Variant, Sequence[RunResult]]) -> dict[str, dict
 def draw_figures(groups: Mapping[Variant, Sequence[RunResult]], out: Path) -> tuple[list[str], list[str]]:
     """Draw every figure whose data exist; returns (files written, 'figure: why skipped' lines)."""
     plans = [
-        (name, comparison_curves(groups, algos, needed), title, name.startswith("figure5"),
+        (name, comparison_curves(groups, algos, needed), title, RANGE_LABELS.get(name),
          f"no finished run of {' or '.join(needed)} (without sweep axes)")
         for name, title, algos, needed in COMPARISONS
     ]  # fmt: skip
     plans.append(("figure7_eps", axis_curves(groups, "ramu", "eps"), "Figure 7: RAMU (Wang 0.75) for several eps",
-                  False, "no finished ramu run with an eps axis (study eps)"))  # fmt: skip
+                  None, "no finished ramu run with an eps axis (study eps)"))  # fmt: skip
     written, skipped = [], []
-    for name, curves, title, shade, why_not in plans:
+    for name, curves, title, range_label, why_not in plans:
         if curves:
-            plot_test_sweep(curves, out / f"{name}.png", title, shade_training_range=shade)
+            plot_test_sweep(curves, out / f"{name}.png", title, range_label)
             written.append(f"{name}.png")
         else:
             skipped.append(f"{name}: {why_not}")
