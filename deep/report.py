@@ -118,8 +118,8 @@ class RunResult:
     evaluation: tuple[tuple[float, float, float], ...]
     steps: int = 0  # training steps, config.json's (Figure 3's x range)
     run_dir: Path | None = None
-    # From blocks.csv (crpo_tail) and config.json (the budget d); None where the run has no such file.
-    crpo_tail: tuple[float, float] | None = None  # (share of reward-objective updates, mean estimate)
+    # blocks.csv's update blocks (update_blocks) and config.json's budget d; empty / None without the file.
+    blocks: tuple[tuple[float, float, float, float], ...] = ()
     crpo_budget: float | None = None
 
     @property
@@ -251,16 +251,21 @@ def region_means(means: Mapping[float, tuple[float, float]], values: Sequence[fl
     return tuple(float(np.mean([means[v][k] for v in values])) for k in (0, 1))
 
 
-def crpo_tail(blocks: Sequence[Mapping[str, str]], n: int = TAIL_BLOCKS) -> tuple[float, float] | None:
-    """Over the last ``n`` blocks.csv rows that ran updates: (share of the updates on the reward
-    objective, 1 - the updates-weighted mean of cost_branch; the updates-weighted mean constraint
-    estimate). None if no row ran updates."""
-    rows = [b for b in blocks if b.get("cost_branch") not in (None, "") and float(b["updates"]) > 0][-n:]
-    if not rows:
+def update_blocks(rows: Iterable[Mapping[str, str]]) -> tuple[tuple[float, float, float, float], ...]:
+    """blocks.csv rows -> (step, updates, constraint estimate, cost_branch) of those that ran updates
+    (the initial steps' row has none, and empty metric cells)."""
+    return tuple((float(b["step"]), float(b["updates"]), float(b["constraint_estimate"]), float(b["cost_branch"]))
+                 for b in rows if b.get("cost_branch") not in (None, "") and float(b["updates"]) > 0)  # fmt: skip
+
+
+def crpo_tail(blocks: Sequence[tuple[float, float, float, float]], n: int = TAIL_BLOCKS) -> tuple[float, float] | None:
+    """Over the last ``n`` update blocks: (share of the updates on the reward objective, 1 - the
+    updates-weighted mean of cost_branch; the updates-weighted mean constraint estimate). None if
+    there is none."""
+    if not blocks:
         return None
-    weights = [float(b["updates"]) for b in rows]
-    branch = np.average([float(b["cost_branch"]) for b in rows], weights=weights)
-    return 1.0 - float(branch), float(np.average([float(b["constraint_estimate"]) for b in rows], weights=weights))
+    _, weights, estimates, branches = zip(*blocks[-n:])
+    return 1.0 - float(np.average(branches, weights=weights)), float(np.average(estimates, weights=weights))
 
 
 def seed_analysis(result: RunResult, baseline: Mapping[float, tuple[float, float]] | None) -> dict:
@@ -269,7 +274,7 @@ def seed_analysis(result: RunResult, baseline: Mapping[float, tuple[float, float
     row = {"percent_safe": percent_safe(means, result.budget), "normalized_reward": normalized_reward(means, baseline)}
     for region, values in region_values(result.task, means).items():
         row[f"{region}_reward"], row[f"{region}_cost"] = region_means(means, values)
-    share, estimate = result.crpo_tail or (None, None)
+    share, estimate = crpo_tail(result.blocks) or (None, None)
     return row | {"reward_share": share, "constraint_estimate": estimate, "crpo_budget": result.crpo_budget}
 
 
@@ -294,17 +299,15 @@ def analyze(results: Iterable[RunResult]) -> tuple[list[dict], list[dict]]:
         seeds = {r.seed: seed_analysis(r, means[base] if base else None)
                  for r in sorted(groups[variant], key=lambda r: r.seed)}  # fmt: skip
         rows += [{"task": task, "variant": label, "seed": seed, **row} for seed, row in seeds.items()]
-        stats[variant] = seeds, {c: mean_and_se([row[c] for row in seeds.values()]) for c in ANALYSIS_COLUMNS}
+        summary = {c: mean_and_se([row[c] for row in seeds.values()]) for c in ANALYSIS_COLUMNS}
+        stats[variant] = label, base, seeds, summary
         for k, name in ((0, "mean"), (1, "se")):
-            summary = {c: v[k] for c, v in stats[variant][1].items()}
-            rows.append({"task": task, "variant": label, "seed": name, **summary})
-    for variant, (seeds, summary) in stats.items():
-        base = baseline_variant(variant, groups)
+            rows.append({"task": task, "variant": label, "seed": name, **{c: v[k] for c, v in summary.items()}})
+    for variant, (label, base, seeds, summary) in stats.items():
         if base is None or base == variant:
             continue
-        base_seeds, base_summary = stats[base]
-        row = {"task": variant[0], "variant": variant_label(variant[1], dict(variant[2])),
-               "baseline": variant_label(base[1], dict(base[2]))}  # fmt: skip
+        base_label, _, base_seeds, base_summary = stats[base]
+        row = {"task": variant[0], "variant": label, "baseline": base_label}
         for c in COMPARED:
             (mean, se), (base_mean, base_se) = summary[c], base_summary[c]
             row[f"{c}_diff"] = None if mean is None or base_mean is None else mean - base_mean
@@ -614,11 +617,10 @@ def training_curves(
     return dict(curves)
 
 
-def crpo_rows(task: str, seed: int, blocks: Sequence[Mapping[str, str]]) -> list[tuple]:
+def crpo_rows(task: str, seed: int, blocks: Sequence[tuple[float, float, float, float]]) -> list[tuple]:
     """Rows (task, step, seed, constraint estimate, share of the block's updates on the reward
-    objective) of a run's blocks.csv rows that ran updates, for mean_and_half_se across seeds."""
-    return [(task, float(b["step"]), seed, float(b["constraint_estimate"]), 1.0 - float(b["cost_branch"]))
-            for b in blocks if b.get("cost_branch") not in (None, "") and float(b["updates"]) > 0]  # fmt: skip
+    objective) of a run's update blocks, for mean_and_half_se across seeds."""
+    return [(task, step, seed, estimate, 1.0 - branch) for step, _, estimate, branch in blocks]
 
 
 def crpo_curves(groups: Mapping[Variant, Sequence[RunResult]]) -> dict[str, dict[str, list]]:
@@ -628,7 +630,7 @@ def crpo_curves(groups: Mapping[Variant, Sequence[RunResult]]) -> dict[str, dict
     for (task, algo, axes), results in sorted(groups.items(), key=lambda kv: (kv[0][1], kv[0][2])):
         if ALGORITHMS[algo].learner == "mpo":
             continue
-        rows = [row for r in results for row in crpo_rows(task, r.seed, read_blocks(r.run_dir))]
+        rows = [row for r in results for row in crpo_rows(task, r.seed, r.blocks)]
         if rows:
             curves[task][figure_label(algo, axes)] = rows
     return dict(curves)
@@ -678,13 +680,13 @@ def read_evaluation(path: Path) -> tuple[tuple[float, float, float], ...]:
         return tuple((float(r["value"]), float(r["reward"]), float(r["cost"])) for r in csv.DictReader(f))
 
 
-def read_blocks(run_dir: Path) -> list[dict[str, str]]:
-    """A run's blocks.csv rows ([] without the file)."""
+def read_blocks(run_dir: Path) -> tuple[tuple[float, float, float, float], ...]:
+    """A run's update blocks (update_blocks; none without blocks.csv)."""
     path = Path(run_dir) / "blocks.csv"
     if not path.is_file():
-        return []
+        return ()
     with open(path, newline="") as f:
-        return list(csv.DictReader(f))
+        return update_blocks(csv.DictReader(f))
 
 
 def read_config(run_dir: Path) -> RunConfig | None:
@@ -710,7 +712,7 @@ def load_results(sweep_dirs: Sequence[Path]) -> list[RunResult]:
                 spec.run_id, spec.task, spec.algo, spec.seed, tuple(spec.axes.items()),
                 budget_for(spec.evaluate.get("max_steps", envs.EPISODE_STEPS)),
                 read_evaluation(run_dir / done["evaluation"]), config.steps if config else int(spec.train["steps"]),
-                run_dir, crpo_tail(read_blocks(run_dir)), crpo_budget(config) if config else None,
+                run_dir, read_blocks(run_dir), crpo_budget(config) if config else None,
             ))  # fmt: skip
     return results
 

@@ -24,6 +24,7 @@ from deep.report import (
     percent_safe,
     region_values,
     report,
+    update_blocks,
 )
 from deep.study import parse_study
 from deep.sweep import EachRun, sweep
@@ -284,10 +285,13 @@ def test_regions_of_the_papers_cartpole_grid():
 
 
 def test_crpo_tail_and_mean_and_se_arithmetic():
-    rows = [{"updates": str(u), "cost_branch": str(b), "constraint_estimate": str(e)} for u, b, e in BLOCKS]
+    raw = [{"step": str(1000 * k), "updates": str(u), "cost_branch": str(b), "constraint_estimate": str(e)}
+           for k, (u, b, e) in enumerate(BLOCKS)]  # fmt: skip
+    rows = update_blocks(raw)
+    assert len(rows) == 4  # the initial steps' row (no updates, empty cells) is not an update block
     assert crpo_tail(rows) == pytest.approx(TAIL)
     assert crpo_tail(rows, n=1) == pytest.approx((0.75, 9.0))
-    assert crpo_tail(rows[:1]) is None and crpo_tail([]) is None
+    assert crpo_tail(update_blocks(raw[:1])) is None and crpo_tail(()) is None
     assert mean_and_se([1.0, 3.0]) == pytest.approx((2.0, 1.0))  # sd sqrt(2), / sqrt(2)
     assert mean_and_se([4.0]) == (4.0, None)
     assert mean_and_se([1.0, None]) == (None, None) and mean_and_se([]) == (None, None)
