@@ -1,0 +1,15 @@
+#!/usr/bin/env bash
+# One part of the robustness sweep: the same command every time, in the background of the caller;
+# a line in parts.csv when the part starts and another when it ends (a part killed with the session
+# leaves only its start line; start.sh marks it killed).
+set -u
+cd "${STUDY_CLONE:-/work/robustness-study}"
+out=runs/robustness; mkdir -p "$out"
+log="$out/parts.csv"
+[ -f "$log" ] || echo "event,commit,start_utc,end_utc,wall_s,exit,cpu" > "$log"
+commit=$(git rev-parse --short HEAD); cpu=$(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | sed 's/^ *//')
+start=$(date -u +%FT%TZ); t0=$(date +%s)
+echo "start,$commit,$start,,,,\"$cpu\"" >> "$log"
+.venv/bin/ramu sweep robustness --out "$out" --no-progress >> "$out/sweep.log" 2>&1
+rc=$?
+echo "end,$commit,$start,$(date -u +%FT%TZ),$(( $(date +%s) - t0 )),$rc,\"$cpu\"" >> "$log"

@@ -1,0 +1,42 @@
+#!/usr/bin/env bash
+# Start this sitting's part of the robustness sweep, in the background. If the machine still has the
+# pinned clone and its runs, the sweep resumes them; on a new machine it re-creates the clone at the
+# pinned commit (PINNED) and restores the runs from the snapshot committed beside this script (sweep/).
+set -eu
+here=$(cd "$(dirname "$0")" && pwd)
+clone=${STUDY_CLONE:-/work/robustness-study}
+pinned=$(cat "$here/PINNED")
+if [ ! -d "$clone/.git" ]; then
+  git clone -q "$(git -C "$here" rev-parse --show-toplevel)" "$clone"
+  git -C "$clone" checkout -q --detach "$pinned"
+fi
+[ "$(git -C "$clone" rev-parse HEAD)" = "$pinned" ] || { echo "start.sh: $clone is not at $pinned" >&2; exit 1; }
+if [ ! -x "$clone/.venv/bin/ramu" ]; then
+  (cd "$clone" && python3 -m venv .venv && .venv/bin/pip install -q torch==2.13.0 && .venv/bin/pip install -q -e .)
+fi
+run="$clone/runs/robustness"
+if [ ! -d "$run" ] && [ -d "$here/sweep" ]; then
+  mkdir -p "$clone/runs" && cp -a "$here/sweep" "$run" && echo "start.sh: runs restored from $here/sweep"
+fi
+if pgrep -f "ramu sweep robustness" > /dev/null; then echo "start.sh: the sweep is already running" >&2; exit 1; fi
+# A part that ended with its session left only its start line: close it at its last block's time.
+if [ -f "$run/parts.csv" ]; then
+  python3 - "$run" <<'PY'
+import csv, datetime, pathlib, sys
+run = pathlib.Path(sys.argv[1])
+rows = list(csv.DictReader(open(run / "parts.csv")))
+closed = {r["start_utc"] for r in rows if r["event"] in ("end", "killed")}
+last = max(p.stat().st_mtime for p in run.glob("runs/*/blocks.csv"))
+end = datetime.datetime.fromtimestamp(last, datetime.timezone.utc)
+with open(run / "parts.csv", "a", newline="") as f:
+    for r in rows:
+        if r["event"] == "start" and r["start_utc"] not in closed:
+            start = datetime.datetime.strptime(r["start_utc"], "%Y-%m-%dT%H:%M:%SZ").replace(tzinfo=datetime.timezone.utc)
+            wall = int((end - start).total_seconds())
+            csv.writer(f).writerow(["killed", r["commit"], r["start_utc"], end.strftime("%Y-%m-%dT%H:%M:%SZ"), wall, "", r["cpu"]])
+PY
+fi
+# Compiled kernels cut short by a kill can be left truncated in Inductor's cache: compile afresh.
+rm -rf /tmp/torchinductor_"$(id -un)"
+STUDY_CLONE="$clone" setsid nohup "$here/part.sh" > /dev/null 2>&1 < /dev/null &
+echo "start.sh: part started; progress in $run/sweep.log and $run/runs/*/blocks.csv"
