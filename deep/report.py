@@ -30,7 +30,7 @@ the differences of the means and their standard errors sqrt(SE_a^2 + SE_b^2) (se
 and in how many shared seeds the outer cost is at most the baseline seed's.
 
 ``--with-runs`` also copies every finished run's small files (RUN_FILES: settings, training logs,
-evaluation episodes; no checkpoint, policy or per-run figure) and study.json into OUT, and then
+evaluation episodes; no checkpoint, policy or per-run figure), study.json and parts.csv into OUT, and then
 reports from that copy, so OUT is itself a sweep directory: ``ramu report OUT`` rewrites the same
 summary. That is how results are committed (docs/results.md).
 """
@@ -67,7 +67,7 @@ from deep.plots import (
     shading_note,
 )
 from deep.study import RunSpec, variant_label
-from deep.sweep import DONE_FILE, read_json
+from deep.sweep import DONE_FILE, PARTS_FILE, read_json
 
 SUMMARY_FIELDS = ("task", "algo", "variant", "seeds", "test_envs", "percent_safe", "mean_reward",
                   "normalized_reward", "mean_cost", "budget")  # fmt: skip
@@ -738,8 +738,8 @@ def missing_runs(sweep_dirs: Sequence[Path]) -> list[str]:
 
 def copy_small_files(sweep_dirs: Sequence[Path], out: Path) -> None:
     """Copy those RUN_FILES that exist of every finished run to out/runs/<run_id>/, and the first
-    directory's study.json to out."""
-    copies = [(Path(sweep_dirs[0]) / "study.json", out / "study.json")]
+    directory's study.json and parts.csv (the sweep's parts, where it has one) to out."""
+    copies = [(Path(sweep_dirs[0]) / name, out / name) for name in ("study.json", PARTS_FILE)]
     for sweep_dir in sweep_dirs:
         for marker in sorted(Path(sweep_dir).glob(f"runs/*/{DONE_FILE}")):
             copies += [(marker.parent / name, out / "runs" / marker.parent.name / name) for name in RUN_FILES]

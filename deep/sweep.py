@@ -10,6 +10,11 @@ Layout: DIR/study.json (the expanded study), DIR/runs/<run_id>/ holding the run 
 - ``error.json`` why the last attempt failed (removed when an attempt starts);
 - ``worker.log`` the process's stdout/stderr (the first run of a stacked group holds it).
 
+and DIR/parts.csv, one row when a part (one ``ramu sweep`` that has runs to do) starts and one when it
+ends: the code's commit, start and end (UTC), wall seconds, the outcome and the CPU model. A part
+killed with its process (a machine restart, a session's end) leaves only its start row; the next part
+closes it with a ``killed`` row timed at the last file its runs wrote.
+
 A run with a ``checkpoint.pt`` but no ``done.json`` was interrupted: it resumes from the checkpoint
 (``train(..., resume=True)`` continues exactly). A failure is recorded and the others go on;
 the sweep exits non-zero if any run failed.
@@ -37,6 +42,8 @@ process uses that many torch threads on either backend.
 from __future__ import annotations
 
 import argparse
+import calendar
+import csv
 import dataclasses
 import json
 import multiprocessing
@@ -51,13 +58,14 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from deep import rundir
+from deep import hardware, rundir
 from deep.config import EvalSettings, RunConfig
 from deep.io import ERROR_FILE, atomic_text, write_error
 from deep.process import busy_cpus, keep_freed_memory, threads_for, usable_cpus
 from deep.study import Resources, RunSpec, Study, load_study, select, shipped_studies
 
-SPEC_FILE, DONE_FILE, LOG_FILE = "spec.json", "done.json", "worker.log"
+SPEC_FILE, DONE_FILE, LOG_FILE, PARTS_FILE = "spec.json", "done.json", "worker.log", "parts.csv"
+PART_FIELDS = ("event", "commit", "start_utc", "end_utc", "wall_s", "outcome", "cpu")
 EVAL_DIR = "eval"
 POLL_SECONDS = 2.0
 
@@ -508,6 +516,11 @@ def _sweep(study: Study, out: Path, specs: Sequence[RunSpec], backend: str, work
     resources = dataclasses.replace(study.resources, num_cpus=placement.threads)
     if groups:
         print(f"ramu sweep: {placement.describe()}", flush=True)
+        close_killed_parts(out)
+        part = {"commit": rundir.source_commit() or "", "start_utc": utc(time.time()), "cpu": hardware.cpu()[0]}
+        append_part(out, {"event": "start", **part})
+        start = time.monotonic()
+    ending = "stopped"  # an exception (a Ctrl-C included) leaves the part on the way out
     try:
         if backend == "ray":
             run_ray(groups, out, runner, resources, keep, placement, ray_address, workers, bar)
@@ -515,10 +528,57 @@ def _sweep(study: Study, out: Path, specs: Sequence[RunSpec], backend: str, work
             run_inline(groups, out, runner, resources, keep, placement, bar)
         else:
             run_local(groups, out, runner, resources, keep, placement, bar)
+        ending = "finished"
     finally:
         outcomes = bar.close()
+        if groups:
+            append_part(out, {"event": "end", **part, "end_utc": utc(time.time()),
+                              "wall_s": round(time.monotonic() - start),
+                              "outcome": f"{ending}: {status_line(outcomes, 0).removeprefix('running 0, ')}"})  # fmt: skip
     order = {s.run_id: i for i, s in enumerate(specs)}
     return sorted(outcomes, key=lambda o: order[o.run_id])
+
+
+def utc(seconds: float) -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(seconds))
+
+
+def read_parts(out: Path) -> list[dict]:
+    """DIR/parts.csv's rows (none before the first part)."""
+    path = Path(out) / PARTS_FILE
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def append_part(out: Path, row: dict) -> None:
+    """One row of DIR/parts.csv, flushed to disk (a log: each row is one short append)."""
+    path = Path(out) / PARTS_FILE
+    new = not path.exists()
+    with open(path, "a", newline="") as f:
+        writer = csv.DictWriter(f, PART_FIELDS)
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def close_killed_parts(out: Path) -> None:
+    """Close every part that has a start row and no other: it died with its process. Its ``killed`` row
+    ends at the last time a file under DIR/runs was written, at or after its start (the start itself
+    if none was); its wall time runs to there."""
+    rows = read_parts(out)
+    closed = {r["start_utc"] for r in rows if r["event"] != "start"}
+    files = [p for p in (Path(out) / "runs").rglob("*") if p.is_file()]
+    last = max((p.stat().st_mtime for p in files), default=0.0)
+    for row in rows:
+        if row["event"] == "start" and row["start_utc"] not in closed:
+            began = calendar.timegm(time.strptime(row["start_utc"], "%Y-%m-%dT%H:%M:%SZ"))
+            end = max(int(last), began)
+            append_part(out, {**row, "event": "killed", "end_utc": utc(end), "wall_s": end - began,
+                              "outcome": "killed: no end row"})  # fmt: skip
 
 
 def study_record(study: Study) -> dict:

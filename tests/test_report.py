@@ -188,7 +188,8 @@ def test_with_runs_makes_the_report_folder_a_sweep_directory_without_large_files
     assert copied == sorted(f"runs/{run}/{name}" for run in ("cartpole_swingup__ramu__seed0", "cartpole_swingup__ramu__seed1",
                             "cartpole_swingup__safe__seed0", "cartpole_swingup__safe__seed1")
                             for name in ("spec.json", "done.json", "episodes.csv", "eval/evaluation.csv"))  # fmt: skip
-    assert (out / "study.json").read_text() == (sweep_dir / "study.json").read_text()
+    for name in ("study.json", "parts.csv"):  # the study, and the log of the sweep's parts
+        assert (out / name).read_text() == (sweep_dir / name).read_text(), name
     report([sweep_dir], tmp_path / "original")
     report([out], tmp_path / "again")
     for name in ("summary.md", "summary.csv", "analysis.md", "analysis.csv", "comparison.csv"):

@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from deep import hardware, rundir
 from deep.study import Resources, load_study, parse_study
 from deep.sweep import (
     DONE_FILE,
@@ -22,12 +23,15 @@ from deep.sweep import (
     SPEC_FILE,
     EachRun,
     Placement,
+    append_part,
     execute_group,
     main,
     plan_placement,
+    read_parts,
     run_dir_of,
     sweep,
     train_and_evaluate,
+    utc,
 )
 from deep.train import MACHINE_FIELDS, train
 
@@ -105,6 +109,33 @@ def test_failures_are_reported_killed_runs_resume_and_finished_runs_are_skipped(
     finished = [r.run_id for r in study.runs() if r.algo != "dr"]
     third = sweep(study, tmp_path, workers=0, runner=EachRun(never_called), only=finished, progress=False)
     assert [o.status for o in third] == ["skipped"] * 3
+
+
+def test_every_part_is_logged_and_a_killed_part_is_closed_at_its_last_write(tmp_path):
+    """parts.csv: a start and an end row for each sweep that had runs to do, with the code's commit and
+    the CPU; a part that died (only its start row) is closed by the next one with a ``killed`` row at
+    the last time a file of the runs was written."""
+    study = parse_study(FAKE | {"algos": ["safe", "dr"]})  # dr fails every time: each sweep has work
+    sweep(study, tmp_path, workers=0, runner=EachRun(fake_runner), progress=False)
+    (start, end) = read_parts(tmp_path)
+    assert (start["event"], end["event"]) == ("start", "end")
+    assert start["commit"] == end["commit"] == (rundir.source_commit() or "")
+    assert start["cpu"] == end["cpu"] == hardware.cpu()[0] and end["start_utc"] == start["start_utc"]
+    assert end["outcome"] == "finished: done 1, skipped 0, failed 1" and int(end["wall_s"]) >= 0
+    assert end["end_utc"] >= start["start_utc"]
+
+    died = 1_700_000_000  # a part that started then, wrote its last file 600 s later, and was killed
+    append_part(tmp_path, {"event": "start", "commit": "abc1234", "start_utc": utc(died), "cpu": "X"})
+    for path in (tmp_path / "runs").rglob("*"):
+        os.utime(path, (died + 600, died + 600))
+    sweep(study, tmp_path, workers=0, runner=EachRun(fake_runner), progress=False)
+    rows = read_parts(tmp_path)
+    assert [r["event"] for r in rows] == ["start", "end", "start", "killed", "start", "end"]
+    assert rows[3] == {"event": "killed", "commit": "abc1234", "start_utc": utc(died),
+                      "end_utc": utc(died + 600), "wall_s": "600", "outcome": "killed: no end row", "cpu": "X"}
+    assert rows[5]["outcome"] == "finished: done 0, skipped 1, failed 1"
+    sweep(study, tmp_path, workers=0, runner=EachRun(fake_runner), progress=False)
+    assert [r["event"] for r in read_parts(tmp_path)][6:] == ["start", "end"]  # closed once, not again
 
 
 @pytest.mark.parametrize("groups, num_cpus, workers, usable, busy, expected", [
