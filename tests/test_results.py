@@ -15,11 +15,12 @@ import numpy as np
 import pytest
 
 from deep import envs
+from deep.checkpoint import load_checkpoint
 from deep.config import EvalSettings
 from deep.report import load_results, read_evaluation, report
 from deep.study import load_study
 from deep.sweep import study_record, sweep
-from deep.train import RunConfig
+from deep.train import RunConfig, check_checkpoint
 
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"  # one sweep directory per study
 SLICE = "cartpole_swingup__mpo__seed0"  # the regression slice: the cheapest algorithm, one seed
@@ -32,6 +33,9 @@ BAND_SDS = 5
 
 
 COMMITTED = ("learning", "mpo-lr", "mpo-tau", "mpo-std")  # docs/results/<study>/, each from `ramu sweep <study>`
+# Sweeps still running, whose state is committed between sittings (study-state/<study>/README.md).
+IN_PROGRESS = ("robustness",)
+STATE = RESULTS.parents[1] / "study-state"
 LONG_RUNS = RESULTS / "mpo-100k"  # single `ramu train` runs, one folder per seed (docs/results.md, "100k steps")
 
 
@@ -42,16 +46,21 @@ def test_committed_summary_is_the_report_of_the_committed_runs(tmp_path, name):
         assert (tmp_path / file).read_text() == (RESULTS / name / file).read_text(), file
 
 
-@pytest.mark.parametrize("name", COMMITTED)
-def test_committed_runs_are_the_shipped_study_finished_and_without_large_files(name):
-    """Every run of the shipped study is committed, finished, with the settings it has now (so a
-    change to the study's runs needs new results; its prose description and where its runs execute,
-    ``[resources]``, may change, as for a sweep resumed into the same directory)."""
-    study, results = load_study(name), RESULTS / name
-    committed = json.loads((results / "study.json").read_text())
+def assert_is_shipped_study(study_json: Path, study) -> None:
+    """A sweep's study.json records the shipped study, but for its prose description and where its runs
+    execute (``[resources]``), which may change, as for a sweep resumed into the same directory."""
+    committed = json.loads(study_json.read_text())
     shipped = json.loads(json.dumps(study_record(study)))
     free = ("description", "resources")
     assert {k: v for k, v in committed.items() if k not in free} == {k: v for k, v in shipped.items() if k not in free}
+
+
+@pytest.mark.parametrize("name", COMMITTED)
+def test_committed_runs_are_the_shipped_study_finished_and_without_large_files(name):
+    """Every run of the shipped study is committed, finished, with the settings it has now (so a
+    change to the study's runs needs new results)."""
+    study, results = load_study(name), RESULTS / name
+    assert_is_shipped_study(results / "study.json", study)
     assert {r.run_id for r in load_results([results])} == {spec.run_id for spec in study.runs()}
     for spec in study.runs():
         saved = json.loads((results / "runs" / spec.run_id / "spec.json").read_text())
@@ -131,3 +140,21 @@ def test_rerun_of_one_committed_run_lands_in_the_committed_seed_band(tmp_path):
     assert low <= reward <= high, f"mean reward {reward:.1f} outside the committed band [{low:.1f}, {high:.1f}]"
     low, high = seed_band([c for _, c in committed])
     assert low <= cost <= high, f"mean cost {cost:.1f} outside the committed band [{low:.1f}, {high:.1f}]"
+
+
+@pytest.mark.parametrize("name", IN_PROGRESS)
+def test_state_of_a_study_in_progress_is_the_shipped_study_and_resumes(name):
+    """The committed state of a sweep still running (study-state/<study>/sweep) is the shipped
+    study's, so the study's TOML cannot change under it unnoticed; every run in it was trained by the
+    pinned commit only; and every checkpoint passes the checks ``ramu train --resume`` makes before it
+    writes anything: its config is config.json's, its step within the run's length, and the logs hold
+    at least the bytes it recorded."""
+    study, sweep_dir = load_study(name), STATE / name / "sweep"
+    assert_is_shipped_study(sweep_dir / "study.json", study)
+    pinned = (STATE / name / "PINNED").read_text().strip()
+    run_dirs = sorted((sweep_dir / "runs").iterdir())
+    assert run_dirs and {d.name for d in run_dirs} <= {spec.run_id for spec in study.runs()}
+    for run_dir in run_dirs:
+        record = json.loads((run_dir / "config.json").read_text())
+        assert all(pinned.startswith(c) for c in [record["commit"]] + [r["commit"] for r in record["resume_history"]])
+        check_checkpoint(RunConfig.load(run_dir), run_dir, load_checkpoint(run_dir / "checkpoint.pt"))
