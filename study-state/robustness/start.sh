@@ -2,6 +2,7 @@
 # Start this sitting's part of the robustness sweep, in the background. If the machine still has the
 # pinned clone and its runs, the sweep resumes them; on a new machine it re-creates the clone at the
 # pinned commit (PINNED) and restores the runs from the snapshot committed beside this script (sweep/).
+# start.sh --restore-only: all of that but the start.
 set -eu
 here=$(cd "$(dirname "$0")" && pwd)
 clone=${STUDY_CLONE:-/work/robustness-study}
@@ -18,6 +19,7 @@ run="$clone/runs/robustness"
 if [ ! -d "$run" ] && [ -d "$here/sweep" ]; then
   mkdir -p "$clone/runs" && cp -a "$here/sweep" "$run" && echo "start.sh: runs restored from $here/sweep"
 fi
+[ "${1:-}" = "--restore-only" ] && exit 0
 if pgrep -f "ramu sweep robustness" > /dev/null; then echo "start.sh: the sweep is already running" >&2; exit 1; fi
 # A part that ended with its session left only its start line: close it at its last block's time.
 if [ -f "$run/parts.csv" ]; then
