@@ -68,6 +68,14 @@ def atomic_write(path: Path, write: Callable[[Path], None], suffix: str = ".tmp"
     atomic_write_many([(path, write)], suffix)
 
 
+UTC_FORMAT = "%Y-%m-%dT%H:%M:%SZ"  # the logs' timestamps: config.json's resume history, a sweep's parts.csv
+
+
+def utc(seconds: float) -> str:
+    """``seconds`` since the epoch as UTC in UTC_FORMAT (whole seconds)."""
+    return time.strftime(UTC_FORMAT, time.gmtime(seconds))
+
+
 ERROR_FILE = "error.json"
 
 

@@ -60,7 +60,7 @@ from tqdm import tqdm
 
 from deep import hardware, rundir
 from deep.config import EvalSettings, RunConfig
-from deep.io import ERROR_FILE, atomic_text, write_error
+from deep.io import ERROR_FILE, UTC_FORMAT, atomic_text, utc, write_error
 from deep.process import busy_cpus, keep_freed_memory, threads_for, usable_cpus
 from deep.study import Resources, RunSpec, Study, load_study, select, shipped_studies
 
@@ -539,10 +539,6 @@ def _sweep(study: Study, out: Path, specs: Sequence[RunSpec], backend: str, work
     return sorted(outcomes, key=lambda o: order[o.run_id])
 
 
-def utc(seconds: float) -> str:
-    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(seconds))
-
-
 def read_parts(out: Path) -> list[dict]:
     """DIR/parts.csv's rows (none before the first part)."""
     path = Path(out) / PARTS_FILE
@@ -571,14 +567,15 @@ def close_killed_parts(out: Path) -> None:
     if none was); its wall time runs to there."""
     rows = read_parts(out)
     closed = {r["start_utc"] for r in rows if r["event"] != "start"}
-    files = [p for p in (Path(out) / "runs").rglob("*") if p.is_file()]
-    last = max((p.stat().st_mtime for p in files), default=0.0)
-    for row in rows:
-        if row["event"] == "start" and row["start_utc"] not in closed:
-            began = calendar.timegm(time.strptime(row["start_utc"], "%Y-%m-%dT%H:%M:%SZ"))
-            end = max(int(last), began)
-            append_part(out, {**row, "event": "killed", "end_utc": utc(end), "wall_s": end - began,
-                              "outcome": "killed: no end row"})  # fmt: skip
+    died = [r for r in rows if r["event"] == "start" and r["start_utc"] not in closed]
+    if not died:  # the usual case: no need to look at the runs' files
+        return
+    last = max((p.stat().st_mtime for p in (Path(out) / "runs").rglob("*") if p.is_file()), default=0.0)
+    for row in died:
+        began = calendar.timegm(time.strptime(row["start_utc"], UTC_FORMAT))
+        end = max(int(last), began)
+        append_part(out, {**row, "event": "killed", "end_utc": utc(end), "wall_s": end - began,
+                          "outcome": "killed: no end row"})  # fmt: skip
 
 
 def study_record(study: Study) -> dict:

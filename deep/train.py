@@ -43,7 +43,7 @@ from deep import adversary, board, curves, envs, hardware, rundir
 from deep.actor import Actor, Collector
 from deep.checkpoint import atomic_torch_save_all, load_checkpoint
 from deep.config import PROCESS_FIELDS, Hyperparameters, RunConfig, check_stackable, discounted_budget
-from deep.io import ERROR_FILE, CsvLog, atomic_text, write_error
+from deep.io import ERROR_FILE, CsvLog, atomic_text, utc, write_error
 from deep.learner import Learner
 from deep.normalizer import RunningMeanStd
 from deep.process import BlockMeter
@@ -329,7 +329,7 @@ def config_record(config: RunConfig, run_dir: Path, seeds: Sequence[int], resume
     machine = {**hardware.describe(config.device), "torch_threads": torch.get_num_threads()}
     history = list(previous.get("resume_history", []))
     if resumed_from is not None:
-        history.append({"time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "from_step": resumed_from,
+        history.append({"time": utc(time.time()), "from_step": resumed_from,
                         "previous_steps": previous.get("steps"), "steps": config.steps, "commit": rundir.source_commit(),
                         "hardware": machine})  # fmt: skip
     return {**config.record(), "stacked_seeds": list(seeds), "commit": previous.get("commit", rundir.source_commit()),

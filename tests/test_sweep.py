@@ -16,6 +16,7 @@ import pytest
 import torch
 
 from deep import hardware, rundir
+from deep.io import utc
 from deep.study import Resources, load_study, parse_study
 from deep.sweep import (
     DONE_FILE,
@@ -31,7 +32,6 @@ from deep.sweep import (
     run_dir_of,
     sweep,
     train_and_evaluate,
-    utc,
 )
 from deep.train import MACHINE_FIELDS, train
 
