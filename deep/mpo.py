@@ -45,6 +45,9 @@ def solve_temperature(
     [lo, hi] (f(lo) < 0 <= f(hi)), and takes the Newton step u - f / f' if it stays inside the
     bracket, else the bracket midpoint. When the constraint is inactive (KL < eps_KL for every eta,
     e.g. all Q equal), u converges to the lower bound, where the weights are as greedy as allowed.
+    The iteration count is fixed, not a tolerance: from a cold start with nearly equal Q (a fresh
+    critic, the first update) 20 iterations can stop at a KL residual ~1e-4; warm-started, later
+    updates converge well within it.
 
     Args:
         q: (K, N, B) action values; eps_kl: (K,) KL bounds; log_temperature: (K,) warm start.

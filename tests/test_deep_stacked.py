@@ -1,17 +1,25 @@
 """Seeds stacked in one process: member k of a stacked learner / run is the single run with
 seed k, its directory is a single run's directory, it resumes (stacked or alone), and it fails alone.
 
-Exactness (measured on this machine, recorded here): with the same random streams, one update of a
-stacked member from a given state equals the single learner's update from that state to within
-float32 reassociation in the batched kernels (vmap turns the per-member matmuls and reductions into
-batched ones, which MKL and ATen may block and sum in another order). The test compares one update
-at a time, from member k's checkpoint, every 25 updates along a 300-update stacked trajectory: the
-largest difference is ~0.005 (RAMU) / ~0.011 (Safe) of the tolerance rtol 1e-5, atol 1e-6
-(|x| x 1e-5 + 1e-6), and ~99% of the compared tensors are bit-identical; a member reading another
-member's data or noise is off by orders of magnitude more. The random streams (generator states)
-are compared exactly. Comparing whole 300-update trajectories instead is not a test of the stacking:
-the members' rounding differences grow chaotically with the updates (measured ~0.2 of the tolerance
-usually, and past it in 2 of 22 runs on 2026-12-15), so it fails by chance.
+Exactness (measured, recorded here): with the same random streams, one update of a stacked member
+from a given state equals the single learner's update from that state to within float32
+reassociation in the batched kernels (vmap turns the per-member matmuls and reductions into batched
+ones, which MKL and ATen may block and sum in another order). The test compares one update at a
+time, from member k's checkpoint, every 25 updates along a 300-update stacked trajectory: the
+largest difference is ~0.03 (RAMU) / ~0.01 (Safe) of the tolerance rtol 1e-5, atol 1e-6 on an Intel
+Skylake-SP guest and on a Zen 2 EPYC guest; a member that reads another member's batch is off by
+orders of magnitude more, and the test checks that this control is caught. The random streams
+(generator states) are compared exactly.
+
+The test runs the E-step temperature solve for 60 iterations, not the default 20: from the cold
+start of update 0 (a fresh critic, nearly equal Q across actions) 20 iterations can stop before
+convergence (KL residual ~1e-4), and where an unconverged Newton/bisection path ends depends on the
+last bit of its inputs. Measured on the Zen 2 guest (and the CI machine of 2026-12-17): one Safe
+member's temperature 5e-4 apart after update 0, moving its weights' KL by 9e-4 and, through Adam's
+per-element normalisation, two policy weights by 5% of the learning rate. Converged, the solve's
+answer does not depend on the path. Comparing whole 300-update trajectories instead is not a test of
+the stacking: the members' rounding differences grow chaotically with the updates, so it fails by
+chance.
 """
 
 from __future__ import annotations
@@ -34,7 +42,8 @@ from deep.sweep import EachRun, execute_group, pack, sweep
 from deep.train import RunConfig, train
 from deep.update import target_spec
 
-RTOL, ATOL = 1e-5, 1e-6  # measured: one update differs by <= ~0.01 of this (module docstring)
+RTOL, ATOL = 1e-5, 1e-6  # measured: one update differs by <= ~0.03 of this (module docstring)
+CONVERGED_SOLVE = 60  # temperature iterations that converge from update 0's cold start (module docstring)
 
 
 def filled_buffer(seed: int, rows: int = 400) -> ReplayBuffer:
@@ -55,16 +64,27 @@ def member_parameters(learner: Learner, k: int) -> dict[str, torch.Tensor]:
     return out
 
 
+def tolerance_used(got: dict[str, torch.Tensor], expected: dict[str, torch.Tensor]) -> dict[str, float]:
+    """Per tensor, the largest |got - expected| as a fraction of the tolerance (module docstring)."""
+    out = {}
+    for name, e in expected.items():
+        bound = ATOL + RTOL * e.abs()
+        out[name] = ((got[name] - e).abs() / bound).max().item()
+    return out
+
+
 @pytest.mark.parametrize("algo", ["ramu", "safe"])
 def test_stacked_member_k_is_the_single_learner_with_seed_k(algo):
     """Along 300 updates of a K = 3 stack, every 25th update of member k is the single learner's
     update from the same state (member k's checkpoint): the same random streams, the same parameters
-    and metrics up to float32 reassociation (module docstring). With the same initialisation, exactly,
-    that is the single run with seed k, update by update."""
-    hp, seeds, updates, every = small_hp(), (4, 0, 7), 300, 25
+    and metrics up to float32 reassociation (module docstring). With the
+    same initialisation, exactly, that is the single run with seed k, update by update. A single
+    learner fed the next member's batch instead must fall outside the tolerance."""
+    hp, seeds, updates, every = small_hp(temperature_iterations=CONVERGED_SOLVE), (4, 0, 7), 300, 25
     buffers = [filled_buffer(s) for s in seeds]
     stacked = Learner(OBS_DIM, ACTION_DIM, target_spec(algo), hp, "cpu", seeds)
     singles = [Learner(OBS_DIM, ACTION_DIM, target_spec(algo), hp, "cpu", s) for s in seeds]
+    controls = [Learner(OBS_DIM, ACTION_DIM, target_spec(algo), hp, "cpu", s) for s in seeds]
     for k, single in enumerate(singles):  # same initialisation, exactly
         for name, value in member_parameters(single, 0).items():
             assert torch.equal(value, member_parameters(stacked, k)[name]), name
@@ -81,13 +101,17 @@ def test_stacked_member_k_is_the_single_learner_with_seed_k(algo):
             single.update([buffer.sample(hp.batch_size, single.generator)])
             assert torch.equal(stacked.generators[k].get_state(), single.generator.get_state())  # same streams
             expected, got = member_parameters(single, 0), member_parameters(stacked, k)
-            for name in expected:
-                torch.testing.assert_close(got[name], expected[name], rtol=RTOL, atol=ATOL, msg=f"update {t}: {name}")
-                bound = ATOL + RTOL * expected[name].abs()
-                worst = max(worst, ((got[name] - expected[name]).abs() / bound).max().item())
-                identical += torch.equal(got[name], expected[name])
-                compared += 1
+            used = tolerance_used(got, expected)
+            assert max(used.values()) <= 1.0, f"update {t}, member {k}: {used}"
+            worst = max(worst, *used.values())
+            identical += sum(torch.equal(got[name], expected[name]) for name in expected)
+            compared += len(expected)
             torch.testing.assert_close(stacked.metric_sums[k], single.metric_sums[0], rtol=RTOL, atol=ATOL)
+            if t == 0:  # the control: member k's first update from the next member's data
+                control = controls[k]
+                control.update([buffers[(k + 1) % len(seeds)].sample(hp.batch_size, control.generator)])
+                caught = max(tolerance_used(member_parameters(control, 0), got).values())
+                assert caught > 10.0, f"member {k} fed another member's batch is within {caught:.2f} of the tolerance"
     print(f"{algo}, {updates} updates: largest parameter difference after one update {worst:.3f} of the "
           f"tolerance; {identical} of {compared} tensors bit-identical")  # fmt: skip
     # The members did train apart: the comparison is not between equal untouched networks.
