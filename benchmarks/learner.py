@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/learner.py [--threads 2] [--updates 60] [--repeats 3] [--steps 3000]
         [--precision fp32 bf16] [--estep-critic pessimistic first] [--algos ramu safe] [--compile]
-        [--members 1 5] [--device cuda]
+        [--members 1 5] [--device cuda] [--quick]
 
 Update shapes are the paper's: batch 256, N = 20 E-step actions, n = 5 perturbed next states
 (RAMU), twin reward and twin cost critics, 3x256 networks, walker_walk dimensions (obs 24,
@@ -14,7 +14,8 @@ cost does not depend on the data). Collection runs the real walker_walk env with
 Actor (policy forward per step, action sampling, transition bookkeeping) for each K, stepping K
 envs in lockstep (aggregate steps/s); --steps 0 skips it.
 Prints one line per measurement and a summary. On CUDA (--device cuda; about 3 minutes with
---compile) the timings synchronise the device before and after each measurement.
+--compile) the timings synchronise the device before and after each measurement. ``--quick``: tiny
+networks and batches (for the test of this script; its figures are not the paper's shapes).
 """
 
 from __future__ import annotations
@@ -94,12 +95,14 @@ def update_matmul_flops(learner: Learner, buffers: list[ReplayBuffer]) -> int:
     return counter.get_total_flops()
 
 
-def gemm_flops_per_second(precision: str, device: str, repeats: int = 20) -> float:
-    """FLOP/s of the update's largest product, the E-step hidden layers' (4, 5120, 256) x (4, 256,
-    256) bmm (4 critics, 256 states x 20 actions), in ``precision``: the matmul speed of the floor."""
+def gemm_flops_per_second(precision: str, device: str, hp: Hyperparameters, repeats: int = 20) -> float:
+    """FLOP/s of the update's largest product, the E-step hidden layers' (4, B x N, H) x (4, H, H) bmm
+    (4 critics, batch B x N E-step actions, hidden width H; at the paper's shapes (4, 5120, 256) x
+    (4, 256, 256)), in ``precision``: the matmul speed of the floor."""
     dtype = torch.bfloat16 if precision == "bf16" else torch.float32
-    a = torch.randn(4, 5120, 256, device=device, dtype=dtype)
-    b = torch.randn(4, 256, 256, device=device, dtype=dtype)
+    rows, width = hp.batch_size * hp.action_samples, hp.hidden
+    a = torch.randn(4, rows, width, device=device, dtype=dtype)
+    b = torch.randn(4, width, width, device=device, dtype=dtype)
     for _ in range(3):
         torch.bmm(a, b)
     best = float("inf")
@@ -111,7 +114,7 @@ def gemm_flops_per_second(precision: str, device: str, repeats: int = 20) -> flo
         if device.startswith("cuda"):
             torch.cuda.synchronize()
         best = min(best, time.perf_counter() - start)
-    return 2 * 4 * 5120 * 256 * 256 / best
+    return 2 * 4 * rows * width * width / best
 
 
 def collection_steps_per_second(task: str, steps: int, members: int = 1) -> tuple[float, float]:
@@ -152,17 +155,19 @@ def main() -> None:
     parser.add_argument("--members", type=int, nargs="+", default=[1], help="seeds stacked per learner (K)")
     parser.add_argument("--floor", action="store_true",
                         help="also print each update's time as a fraction of its matmul floor (FLOPs / bmm speed)")  # fmt: skip
+    parser.add_argument("--quick", action="store_true", help="tiny networks (for the test of this script)")
     args = parser.parse_args()
     keep_freed_memory()
     torch.set_num_threads(args.threads)
     device = torch.cuda.get_device_name() if args.device.startswith("cuda") else "cpu"
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device} ({device})")
+    small = {"hidden": 32, "batch_size": 32, "action_samples": 4} if args.quick else {}
     learners = {}
     for compiled, algo, precision, estep, k in itertools.product(
         (False, True) if args.compile else (False,), args.algos, args.precision, args.estep_critic, args.members
     ):
         name = f"{algo} {precision} {estep}{' compiled' if compiled else ''}{f' K={k}' if k > 1 else ''}"
-        hp = Hyperparameters(precision=precision, estep_critic=estep)
+        hp = Hyperparameters(precision=precision, estep_critic=estep, **small)
         *learners[name], warmup = make_learner(algo, args.device, compiled, hp, members=k)
         print(f"{name}: warm-up (3 updates{', compile included' if compiled else ''}) {warmup:.1f} s", flush=True)
     results: dict[str, list[float]] = {f"{name} updates/s": [] for name in learners}
@@ -179,9 +184,12 @@ def main() -> None:
                 results.setdefault("bare env steps/s", []).append(bare)
                 print(f"repeat {r}: {label} {collect:8.0f} on {args.task} (bare env {bare:.0f} steps/s)", flush=True)
     if args.floor:  # the eager learner of each name carries the same products as its compiled twin
-        speed = {p: gemm_flops_per_second(p, args.device) for p in args.precision}
+        shapes = Hyperparameters(**small)
+        speed = {p: gemm_flops_per_second(p, args.device, shapes) for p in args.precision}
+        rows, width = shapes.batch_size * shapes.action_samples, shapes.hidden
         for p, flops in speed.items():
-            print(f"matmul speed {p}: {flops / 1e9:.0f} GFLOP/s ((4, 5120, 256) x (4, 256, 256) bmm, best of 20)")
+            print(f"matmul speed {p}: {flops / 1e9:.1f} GFLOP/s ((4, {rows}, {width}) x (4, {width}, {width}) bmm, "
+                  "best of 20)")  # fmt: skip
         counted = {}
         for name, (learner, _) in learners.items():
             eager = name.replace(" compiled", "")

@@ -20,8 +20,9 @@ ROOT = Path(__file__).resolve().parents[1]
     [
         ("tabular.py", ["--quick"], ["memory bandwidth", "sparse S=10000", "per-pair mu"]),
         ("envs.py", ["--repeats", "1", "--tasks", "cartpole_swingup"], ["cartpole_swingup", "cached perturbation switch"]),
-        ("stacking.py", ["--members", "1", "2", "--steps", "300", "--initial-steps", "100", "--block", "100", "--quick"], ["K = 1", "K = 2", "RSS"]),
-        ("learner.py", ["--repeats", "1", "--updates", "2", "--steps", "100", "--floor"], ["ramu fp32 pessimistic updates/s", "ramu bf16 pessimistic updates/s", "collect steps/s", "floor ramu fp32 pessimistic:"]),
+        ("stacking.py", ["--members", "2", "--steps", "300", "--initial-steps", "100", "--block", "100", "--task", "cartpole_swingup",
+                         "--precision", "fp32", "--quick"], ["K = 2 stacked", "2 single runs in sequence", "RSS"]),
+        ("learner.py", ["--repeats", "1", "--updates", "2", "--steps", "100", "--floor", "--quick"], ["ramu fp32 pessimistic updates/s", "ramu bf16 pessimistic updates/s", "collect steps/s", "floor ramu fp32 pessimistic:"]),
         ("placement.py", ["--runs", "2", "--updates", "10", "--small", "--only", "stacked"],  # the rule: test_sweep.py
          ["N = 2: stacked", "placement: 1 process(es)", "up to 2 seed(s)"]),
         ("gpu_check.py", ["--device", "cpu", "--quick"], ["parity fp32: PASS", "parity bf16: PASS", "no host sync per update: n/a on cpu",

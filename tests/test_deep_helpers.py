@@ -12,6 +12,12 @@ from deep.update import target_spec
 OBS_DIM, ACTION_DIM = 3, 2
 
 
+# Temperature iterations that converge from the first update's cold start (log eta = 0, a fresh critic's
+# nearly equal Q), where the default 20 can stop at a KL residual ~1e-4: tests that compare two
+# computations of one update use it, as an unconverged solve ends where float rounding steers it.
+CONVERGED_SOLVE = 60
+
+
 def small_hp(**overrides) -> Hyperparameters:
     return Hyperparameters(**{"hidden": 32, "batch_size": 16, "action_samples": 8, **overrides})
 

@@ -31,7 +31,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from test_deep_helpers import ACTION_DIM, OBS_DIM, small_hp
+from test_deep_helpers import ACTION_DIM, CONVERGED_SOLVE, OBS_DIM, small_hp
 from test_deep_train import ContextualBandit, Killed, rows_without_machine_columns
 
 from deep.cli import main, seed_list
@@ -43,7 +43,6 @@ from deep.train import RunConfig, train
 from deep.update import target_spec
 
 RTOL, ATOL = 1e-5, 1e-6  # measured: one update differs by <= ~0.03 of this (module docstring)
-CONVERGED_SOLVE = 60  # temperature iterations that converge from update 0's cold start (module docstring)
 
 
 def filled_buffer(seed: int, rows: int = 400) -> ReplayBuffer:

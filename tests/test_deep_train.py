@@ -264,7 +264,7 @@ def test_existing_run_directory_needs_resume(tmp_path, capsys):
     assert "--resume" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("estep_critic", ["pessimistic", "first"])
+@pytest.mark.parametrize("estep_critic", ["pessimistic", pytest.param("first", marks=pytest.mark.slow)])
 def test_compiled_update_equals_the_eager_update(estep_critic):
     """--compile runs the same ``losses`` through torch.compile: after 3 RAMU updates on the same batches
     both learners hold the same parameters and duals up to float reassociation.
@@ -273,7 +273,9 @@ def test_compiled_update_equals_the_eager_update(estep_critic):
     20 it is only just converged on this tiny problem, so a rounding difference between eager and
     compiled E-step values can stop the two solves at points 3e-4 apart in log eta (measured, with
     pessimistic twins), which the M-step then carries into the policy (4e-5 in a weight). Converged
-    solves agree to ~1e-7, which is what this test is about.
+    solves agree to ~1e-7, which is what this test is about. Dynamo unrolls the solve loop, so the
+    compile takes most of the time (measured ~100 s per variant on a Zen 2 guest): CI compiles the
+    default E-step critic; "first" (another graph of the same code) is marked slow.
     """
     from test_deep_helpers import random_batch, small_hp
 
