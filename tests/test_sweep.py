@@ -158,8 +158,14 @@ def test_placement_rule(groups, num_cpus, workers, usable, busy, expected):
 
 
 def record_threads(spec, run_dir, resume, device):
+    """A fake run that records its torch threads and its span. It waits (up to 30 s) until a second
+    run has begun, so that two runs placed side by side overlap however slowly their worker processes
+    start; runs placed one after the other never do."""
     began = time.time()
-    time.sleep(1.0)
+    (run_dir / "began").touch()
+    while len(list(run_dir.parent.glob("*/began"))) < 2 and time.time() < began + 30:
+        time.sleep(0.05)
+    time.sleep(0.5)
     (run_dir / "threads.json").write_text(json.dumps([torch.get_num_threads(), began, time.time()]))
 
 
