@@ -6,8 +6,9 @@ from a given state equals the single learner's update from that state to within 
 reassociation in the batched kernels (vmap turns the per-member matmuls and reductions into batched
 ones, which MKL and ATen may block and sum in another order). The test compares one update at a
 time, from member k's checkpoint, every 25 updates along a 300-update stacked trajectory: the
-largest difference is ~0.03 (RAMU) / ~0.01 (Safe) of the tolerance rtol 1e-5, atol 1e-6 on an Intel
-Skylake-SP guest and on a Zen 2 EPYC guest; a member that reads another member's batch is off by
+largest difference is ~0.03 (RAMU) / ~0.01 (Safe) of the tolerance rtol 1e-5, atol 1e-6 on a Zen 2
+EPYC guest (~0.005 / ~0.011 on an Intel Skylake-SP guest, measured earlier with the default 20
+temperature iterations); a member that reads another member's batch is off by
 orders of magnitude more, and the test checks that this control is caught. The random streams
 (generator states) are compared exactly.
 
@@ -76,9 +77,9 @@ def tolerance_used(got: dict[str, torch.Tensor], expected: dict[str, torch.Tenso
 def test_stacked_member_k_is_the_single_learner_with_seed_k(algo):
     """Along 300 updates of a K = 3 stack, every 25th update of member k is the single learner's
     update from the same state (member k's checkpoint): the same random streams, the same parameters
-    and metrics up to float32 reassociation (module docstring). With the
-    same initialisation, exactly, that is the single run with seed k, update by update. A single
-    learner fed the next member's batch instead must fall outside the tolerance."""
+    and metrics up to float32 reassociation (module docstring). With the same initialisation, exactly,
+    that is the single run with seed k, update by update. A single learner fed the next member's batch
+    instead must fall outside the tolerance."""
     hp, seeds, updates, every = small_hp(temperature_iterations=CONVERGED_SOLVE), (4, 0, 7), 300, 25
     buffers = [filled_buffer(s) for s in seeds]
     stacked = Learner(OBS_DIM, ACTION_DIM, target_spec(algo), hp, "cpu", seeds)
