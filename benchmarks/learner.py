@@ -95,12 +95,16 @@ def update_matmul_flops(learner: Learner, buffers: list[ReplayBuffer]) -> int:
     return counter.get_total_flops()
 
 
+def floor_bmm_shape(hp: Hyperparameters) -> tuple[int, int]:
+    """(rows B x N, width H) of the update's largest product, the E-step hidden layers' (4, B x N, H) x
+    (4, H, H) bmm: 4 critics, batch B x N E-step actions, hidden width H (the paper's: 5120, 256)."""
+    return hp.batch_size * hp.action_samples, hp.hidden
+
+
 def gemm_flops_per_second(precision: str, device: str, hp: Hyperparameters, repeats: int = 20) -> float:
-    """FLOP/s of the update's largest product, the E-step hidden layers' (4, B x N, H) x (4, H, H) bmm
-    (4 critics, batch B x N E-step actions, hidden width H; at the paper's shapes (4, 5120, 256) x
-    (4, 256, 256)), in ``precision``: the matmul speed of the floor."""
+    """FLOP/s of the ``floor_bmm_shape`` bmm in ``precision``: the matmul speed of the floor."""
     dtype = torch.bfloat16 if precision == "bf16" else torch.float32
-    rows, width = hp.batch_size * hp.action_samples, hp.hidden
+    rows, width = floor_bmm_shape(hp)
     a = torch.randn(4, rows, width, device=device, dtype=dtype)
     b = torch.randn(4, width, width, device=device, dtype=dtype)
     for _ in range(3):
@@ -186,7 +190,7 @@ def main() -> None:
     if args.floor:  # the eager learner of each name carries the same products as its compiled twin
         shapes = Hyperparameters(**small)
         speed = {p: gemm_flops_per_second(p, args.device, shapes) for p in args.precision}
-        rows, width = shapes.batch_size * shapes.action_samples, shapes.hidden
+        rows, width = floor_bmm_shape(shapes)
         for p, flops in speed.items():
             print(f"matmul speed {p}: {flops / 1e9:.1f} GFLOP/s ((4, {rows}, {width}) x (4, {width}, {width}) bmm, "
                   "best of 20)")  # fmt: skip

@@ -15,6 +15,8 @@ OBS_DIM, ACTION_DIM = 3, 2
 # Temperature iterations that converge from the first update's cold start (log eta = 0, a fresh critic's
 # nearly equal Q), where the default 20 can stop at a KL residual ~1e-4: tests that compare two
 # computations of one update use it, as an unconverged solve ends where float rounding steers it.
+# (The compiled-update test uses 40, converged on its problem: Dynamo unrolls the loop, so each
+# iteration costs compile time.)
 CONVERGED_SOLVE = 60
 
 
