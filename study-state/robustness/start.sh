@@ -20,7 +20,7 @@ if [ ! -d "$run" ] && [ -d "$here/sweep" ]; then
   mkdir -p "$clone/runs" && cp -a "$here/sweep" "$run" && echo "start.sh: runs restored from $here/sweep"
 fi
 [ "${1:-}" = "--restore-only" ] && exit 0
-if pgrep -f "ramu sweep robustness" > /dev/null; then echo "start.sh: the sweep is already running" >&2; exit 1; fi
+if pgrep -f "robustness/part.sh|ramu sweep robustness" > /dev/null; then echo "start.sh: a part is already running" >&2; exit 1; fi
 # A part that ended with its session left only its start line: close it at its last block's time.
 if [ -f "$run/parts.csv" ]; then
   python3 - "$run" <<'PY'
