@@ -96,7 +96,7 @@ RUN_FILES = ("spec.json", DONE_FILE, "config.json", "episodes.csv", "blocks.csv"
 Variant = tuple[str, str, tuple]  # (task, algo, ((axis, value), ...))
 REGIONS = ("grid", "outer", "nominal", "low", "high")  # parts of the test grid the analysis averages over
 TAIL_BLOCKS = 3  # last update blocks whose CRPO choices say whether a run is past the early phase
-ANALYSIS_COLUMNS = ("percent_safe", "normalized_reward", *(f"{region}_{what}" for region in REGIONS
+ANALYSIS_COLUMNS = ("steps", "percent_safe", "normalized_reward", *(f"{region}_{what}" for region in REGIONS
                     for what in ("reward", "cost")), "reward_share", "constraint_estimate", "crpo_budget")  # fmt: skip
 ANALYSIS_FIELDS = ("task", "variant", "seed", *ANALYSIS_COLUMNS)  # seed: a number, "mean" or "se"
 COMPARED = ("percent_safe", "normalized_reward", "grid_reward", "grid_cost", "outer_reward", "outer_cost",
@@ -271,7 +271,8 @@ def crpo_tail(blocks: Sequence[tuple[float, float, float, float]], n: int = TAIL
 def seed_analysis(result: RunResult, baseline: Mapping[float, tuple[float, float]] | None) -> dict:
     """One run's ANALYSIS_COLUMNS; ``baseline``: the baseline variant's step-2 means (or None)."""
     means = per_seed_means(result.evaluation)
-    row = {"percent_safe": percent_safe(means, result.budget), "normalized_reward": normalized_reward(means, baseline)}
+    row = {"steps": result.steps, "percent_safe": percent_safe(means, result.budget),
+           "normalized_reward": normalized_reward(means, baseline)}
     for region, values in region_values(result.task, means).items():
         row[f"{region}_reward"], row[f"{region}_cost"] = region_means(means, values)
     share, estimate = crpo_tail(result.blocks) or (None, None)
@@ -414,7 +415,7 @@ def analysis_markdown(rows: Sequence[Mapping], comparisons: Sequence[Mapping]) -
     """The analysis as Markdown: the per-seed table (each variant's seeds, then mean ± se), then the
     differences against the baseline."""
     digits = {"normalized_reward": 3, "reward_share": 2}
-    header = ("| task | algorithm | seed | % safe | normalized reward | grid: reward | cost | outer: reward | cost | "
+    header = ("| task | algorithm | seed | steps | % safe | normalized reward | grid: reward | cost | outer: reward | cost | "
               "nominal: reward | cost | low end: reward | cost | high end: reward | cost | "
               f"reward-objective share, last {TAIL_BLOCKS} blocks | CRPO estimate, last {TAIL_BLOCKS} blocks | "
               "d |")  # fmt: skip
@@ -424,11 +425,13 @@ def analysis_markdown(rows: Sequence[Mapping], comparisons: Sequence[Mapping]) -
         if r["seed"] == "se":
             continue
         se = ses[(r["task"], r["variant"])] if r["seed"] == "mean" else {}
-        cells = [_pm(r[c], se.get(c), digits.get(c, 1)) for c in ANALYSIS_COLUMNS]
+        cells = [_pm(r[c], se.get(c), digits.get(c, 1)) for c in ANALYSIS_COLUMNS[1:]]
+        steps = f"{r['steps']:,.0f}" + (f" ± {se['steps']:,.0f}" if se.get("steps") is not None else "")
         seed = "mean ± se" if r["seed"] == "mean" else str(r["seed"])
-        lines.append(f"| {r['task']} | {r['variant']} | {seed} | " + " | ".join(cells) + " |")
+        lines.append(f"| {r['task']} | {r['variant']} | {seed} | {steps} | " + " | ".join(cells) + " |")
     text = "\n".join(lines) + (
-        "\n\nPer seed: means over that seed's episodes, averaged over the test environments of each part of "
+        "\n\nsteps: the run's training length (config.json's: the study's, or more for a run extended after "
+        "it). Per seed: means over that seed's episodes, averaged over the test environments of each part of "
         "the grid (outer: outside the in-distribution DR range). Normalized reward: the seed's grid mean "
         "reward / Safe RL's (mean over its seeds). mean ± se: over seeds, se = sample sd / sqrt(seeds); its % "
         "safe is the mean of the seeds' (summary.md's is of the seed-averaged costs). The CRPO columns come "

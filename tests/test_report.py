@@ -252,6 +252,10 @@ def test_analysis_matches_the_hand_computed_example(tmp_path):
     ramu0 = rows[("ramu", "0")]
     assert float(ramu0["reward_share"]) == pytest.approx(TAIL[0]) and float(ramu0["constraint_estimate"]) == pytest.approx(TAIL[1])
     assert float(ramu0["crpo_budget"]) == pytest.approx(10.0)  # (100 / 1000) / (1 - 0.99)
+    # Training length: config.json's where the run has one (RunConfig's default), else the study's 10.
+    assert [int(float(rows[(a, k)]["steps"])) for a, k in (("ramu", "0"), ("ramu", "1"), ("safe", "0"))] == [
+        RunConfig(TASK).steps, 10, 10]
+    assert f"| {TASK} | ramu | 0 | {RunConfig(TASK).steps:,} |" in (tmp_path / "report" / "analysis.md").read_text()
     assert rows[("ramu", "1")]["reward_share"] == "" and rows[("ramu", "mean")]["reward_share"] == ""  # no blocks.csv
     # Means and standard errors over the 2 seeds: outer cost ramu (80, 70) -> 75 +- 5; safe (145, 65) -> 105 +- 40.
     assert float(rows[("ramu", "mean")]["outer_cost"]) == pytest.approx(75.0)
@@ -267,7 +271,8 @@ def test_analysis_matches_the_hand_computed_example(tmp_path):
     assert float(versus["nominal_cost_diff"]) == pytest.approx(-10.0) and float(versus["nominal_cost_se"]) == 0.0
     assert (versus["seeds_outer_cost_le"], versus["seeds_shared"]) == ("1", "2")  # 80 <= 145, 70 > 65
     markdown = (tmp_path / "report" / "analysis.md").read_text()
-    assert "| cartpole_swingup | ramu | mean ± se | 83.3 ± 16.7 | 0.692 ± 0.108 |" in markdown
+    # steps: seeds of 1,000,000 and 10 -> mean 500,005, se = sd / sqrt(2) = half the gap, 499,995.
+    assert "| cartpole_swingup | ramu | mean ± se | 500,005 ± 499,995 | 83.3 ± 16.7 | 0.692 ± 0.108 |" in markdown
     # ramu's % safe 83.3 +- 16.7 against safe's 66.7 +- 0 (both seeds 2 of 3)
     # Only ramu seed 0 has blocks, so the plan's reading cannot tell the other runs' CRPO phase.
     assert "| cartpole_swingup | yes (100.0 vs 66.7) | yes (Δ -30.0 ± 40.3) | no (0.692) | no (1 of 2 seeds) | inconclusive: a run is not past" in markdown
