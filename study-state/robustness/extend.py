@@ -1,8 +1,9 @@
 """The plan's extension rule (docs/results.md, "Analysis plan", addendum of 2026-12-17), run after the
 sweep has finished: a seed with a run not past CRPO's early phase is extended, both of its runs
-together, 9,000 steps (3 blocks) at a time, until both are past it or both reach 127,000 steps.
-Each step is the plan's command from the pinned clone (``ramu train --resume RUN --steps N --threads 1``,
-then ``ramu evaluate RUN``), the seed's two runs side by side, one thread each (as the sweep ran them).
+together, 9,000 steps (3 blocks) at a time, until both are past it or both reach 127,000 steps. The
+training is the plan's command from the pinned clone (``ramu train --resume RUN --steps N --threads 1``),
+the seed's two runs side by side on one thread each (as the sweep ran them), and where extending stops
+both are evaluated (``ramu evaluate RUN`` with the study's evaluation settings, from spec.json).
 
 Run from the pinned clone, with its interpreter, so that the decision is the pinned code's
 (deep.report.crpo_tail and PAST_EARLY_PHASE, the functions ``ramu report`` reads the phase with):
@@ -10,11 +11,12 @@ Run from the pinned clone, with its interpreter, so that the decision is the pin
     cd /work/robustness-study && .venv/bin/python /work/main/study-state/robustness/extend.py runs/robustness
 
 It can be killed at any point and rerun with the same command: each run's length is the one its
-config.json records, a run behind it is resumed to it, and a run is evaluated again unless
-extensions.csv records an evaluation at that length (or, at the planned length, the sweep's done.json
-does). Every train and evaluate step gets a row in runs/robustness/extensions.csv (run, action, from
-and to step, UTC start and end, wall time, exit status, commit, CPU). ``--dry-run`` prints the
-decisions and runs nothing.
+config.json records, and a run behind it is resumed to it. The phase is read from blocks.csv, so a
+run is evaluated once, at the length where extending stops, unless extensions.csv records an
+evaluation at that length (or, at the planned length, the sweep's done.json does). Every train and
+evaluate gets a row in runs/robustness/extensions.csv (run, action, from and to step, UTC start and
+end, wall time, exit status, commit, CPU), its output goes to runs/robustness/extensions/, and
+``--dry-run`` prints the decisions and runs nothing.
 """
 
 from __future__ import annotations
@@ -117,36 +119,36 @@ def evaluate_flags(run: Path) -> list[str]:
 
 
 def extend_seed(sweep: Path, runs: list[Path], planned: int, dry_run: bool, extension: int, cap: int) -> str:
-    """Extend one seed's runs (one per algorithm) by the rule; returns where they stopped, and why."""
+    """Extend one seed's runs (one per algorithm) by the rule, then evaluate them where that stops (the
+    phase is read from blocks.csv, so only the final length is evaluated); returns where, and why."""
     ramu = str(Path(sys.executable).parent / "ramu")  # the pinned clone's CLI
     goal = max(length(r) for r in runs)
     while True:
         behind = [r for r in runs if checkpoint_step(r) < goal]
         if behind:
             if dry_run:
-                return f"would resume {', '.join(r.name for r in behind)} to {goal}"
+                return f"would resume {', '.join(r.name for r in behind)} to {goal:,}"
             side_by_side(sweep, "train", [(r, [ramu, "train", "--resume", str(r), "--steps", str(goal), "--threads", "1",
                                                "--no-progress"], checkpoint_step(r), goal) for r in behind])  # fmt: skip
-        stale = [r for r in runs if not evaluated_at(sweep, r, goal, planned)]
-        if stale:
-            if dry_run:
-                return f"would evaluate {', '.join(r.name for r in stale)} at {goal}"
-            side_by_side(
-                sweep,
-                "evaluate",
-                [
-                    (r, [ramu, "evaluate", str(r), *evaluate_flags(r), "--no-progress"], goal, goal)
-                    for r in stale
-                ],
-            )
         shares = ", ".join(f"{r.name} {_share(r)}" for r in runs)
         if all(past_early_phase(r) for r in runs):
-            return f"past CRPO's early phase at {goal:,} steps (reward share of the last 3 blocks: {shares})"
+            where = f"past CRPO's early phase at {goal:,} steps (reward share of the last 3 blocks: {shares})"
+            break
         if goal >= cap:
-            return f"still in CRPO's early phase at the cap, {goal:,} steps (reward share: {shares})"
+            where = f"still in CRPO's early phase at the cap, {goal:,} steps (reward share: {shares})"
+            break
         if dry_run:
             return f"would extend both to {min(goal + extension, cap):,} (reward share at {goal:,}: {shares})"
         goal = min(goal + extension, cap)
+    stale = [r for r in runs if not evaluated_at(sweep, r, goal, planned)]
+    if stale and dry_run:
+        return f"{where}; would evaluate {', '.join(r.name for r in stale)} there"
+    if stale:
+        evaluations = [
+            (r, [ramu, "evaluate", str(r), *evaluate_flags(r), "--no-progress"], goal, goal) for r in stale
+        ]
+        side_by_side(sweep, "evaluate", evaluations)
+    return where
 
 
 def _share(run: Path) -> str:
