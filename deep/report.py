@@ -425,7 +425,7 @@ def analysis_markdown(rows: Sequence[Mapping], comparisons: Sequence[Mapping]) -
         if r["seed"] == "se":
             continue
         se = ses[(r["task"], r["variant"])] if r["seed"] == "mean" else {}
-        cells = [_pm(r[c], se.get(c), digits.get(c, 1)) for c in ANALYSIS_COLUMNS[1:]]
+        cells = [_pm(r[c], se.get(c), digits.get(c, 1)) for c in ANALYSIS_COLUMNS if c != "steps"]
         steps = f"{r['steps']:,.0f}" + (f" ± {se['steps']:,.0f}" if se.get("steps") is not None else "")
         seed = "mean ± se" if r["seed"] == "mean" else str(r["seed"])
         lines.append(f"| {r['task']} | {r['variant']} | {seed} | {steps} | " + " | ".join(cells) + " |")

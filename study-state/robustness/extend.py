@@ -31,6 +31,7 @@ import sys
 import time
 from pathlib import Path
 
+from deep.hardware import cpu
 from deep.report import PAST_EARLY_PHASE, crpo_tail, read_blocks
 from deep.sweep import checkpoint_step
 
@@ -41,13 +42,6 @@ COLUMNS = ("run", "action", "from_step", "to_step", "start_utc", "end_utc", "wal
 
 def utc() -> str:
     return datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
-
-
-def cpu_model() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return "unknown"
 
 
 def length(run: Path) -> int:
@@ -66,7 +60,10 @@ def past_early_phase(run: Path) -> bool:
 
 def log_rows(sweep: Path) -> list[dict]:
     path = sweep / LOG
-    return list(csv.DictReader(open(path, newline=""))) if path.exists() else []
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
 
 
 def evaluated_at(sweep: Path, run: Path, steps: int, planned: int) -> bool:
@@ -92,7 +89,7 @@ def side_by_side(sweep: Path, action: str, jobs: list[tuple[Path, list[str], int
         row = dict(
             zip(
                 COLUMNS,
-                (run.name, action, lo, hi, start, utc(), round(time.time() - t0), rc, commit, cpu_model()),
+                (run.name, action, lo, hi, start, utc(), round(time.time() - t0), rc, commit, cpu()[0]),
             )
         )
         path = sweep / LOG
