@@ -18,16 +18,20 @@ EMULATED_BF16_SLOWDOWN = 2.5  # fp32 / bf16 update time on a CPU without bf16 un
 
 
 def parse_cpuinfo(text: str) -> tuple[str, frozenset[str]]:
-    """(model name, flags) from the text of /proc/cpuinfo (the first processor's entries)."""
-    model, flags = "", frozenset()
+    """(CPU, flags) from the text of /proc/cpuinfo (the first processor's entries).
+
+    The CPU is the model name followed by "(family F, model M)" where cpuinfo gives them: virtual
+    machines often show a bare "AMD EPYC" for Zen 1, 2 and 3 alike, which only the family and model
+    tell apart.
+    """
+    fields: dict[str, str] = {}
     for line in text.splitlines():
         key, _, value = line.partition(":")
-        key = key.strip()
-        if key == "model name" and not model:
-            model = value.strip()
-        elif key == "flags" and not flags:
-            flags = frozenset(value.split())
-    return model, flags
+        fields.setdefault(key.strip(), value.strip())
+    model, family, number = fields.get("model name", ""), fields.get("cpu family"), fields.get("model")
+    if family and number:
+        model = f"{model} (family {family}, model {number})"
+    return model, frozenset(fields.get("flags", "").split())
 
 
 @cache

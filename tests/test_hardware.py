@@ -7,9 +7,13 @@ import pytest
 from deep import hardware
 
 SKYLAKE = """processor\t: 0
+cpu family\t: 6
+model\t\t: 85
 model name\t: Intel(R) Xeon(R) Processor @ 2.00GHz
 flags\t\t: fpu vme avx2 avx512f avx512dq avx512bw
 processor\t: 1
+cpu family\t: 6
+model\t\t: 85
 model name\t: Intel(R) Xeon(R) Processor @ 2.00GHz
 flags\t\t: fpu vme avx2 avx512f avx512dq avx512bw
 """
@@ -18,8 +22,13 @@ SAPPHIRE_RAPIDS = SKYLAKE.replace("avx512bw", "avx512bw avx512_bf16 amx_bf16 amx
 
 def test_cpuinfo_is_parsed_from_the_first_processor():
     model, flags = hardware.parse_cpuinfo(SKYLAKE)
-    assert model == "Intel(R) Xeon(R) Processor @ 2.00GHz"
+    assert model == "Intel(R) Xeon(R) Processor @ 2.00GHz (family 6, model 85)"
     assert flags == {"fpu", "vme", "avx2", "avx512f", "avx512dq", "avx512bw"}
+
+
+def test_cpu_without_family_and_model_is_its_model_name():
+    text = "processor\t: 0\nmodel name\t: AMD EPYC\nflags\t\t: avx2\n"
+    assert hardware.parse_cpuinfo(text) == ("AMD EPYC", frozenset({"avx2"}))
 
 
 @pytest.mark.parametrize("text, native", [(SKYLAKE, False), (SAPPHIRE_RAPIDS, True),
@@ -39,6 +48,6 @@ def test_bf16_is_native_only_with_bf16_units(text, native, monkeypatch):
 def test_describe_names_the_cpu_and_its_relevant_flags(monkeypatch):
     monkeypatch.setattr(hardware, "cpu", lambda: hardware.parse_cpuinfo(SAPPHIRE_RAPIDS))
     assert hardware.describe("cpu") == {
-        "cpu": "Intel(R) Xeon(R) Processor @ 2.00GHz", "cpu_flags": ["avx2", "avx512f", "avx512_bf16", "amx_bf16",
+        "cpu": "Intel(R) Xeon(R) Processor @ 2.00GHz (family 6, model 85)", "cpu_flags": ["avx2", "avx512f", "avx512_bf16", "amx_bf16",
         "amx_tile"], "device": "cpu", "bf16_native": True,
     }  # fmt: skip

@@ -16,20 +16,27 @@ if [ ! -x "$clone/.venv/bin/ramu" ]; then
   (cd "$clone" && python3 -m venv .venv && .venv/bin/pip install -q torch==2.13.0 && .venv/bin/pip install -q -e .)
 fi
 run="$clone/runs/robustness"
+restored=0
 if [ ! -d "$run" ] && [ -d "$here/sweep" ]; then
-  mkdir -p "$clone/runs" && cp -a "$here/sweep" "$run" && echo "start.sh: runs restored from $here/sweep"
+  mkdir -p "$clone/runs" && cp -a "$here/sweep" "$run" && restored=1 && echo "start.sh: runs restored from $here/sweep"
 fi
 [ "${1:-}" = "--restore-only" ] && exit 0
 if pgrep -f "robustness/part.sh|ramu sweep robustness" > /dev/null; then echo "start.sh: a part is already running" >&2; exit 1; fi
-# A part that ended with its session left only its start line: close it at its last block's time.
+# A part that ended with its session left only its start line: close it where its kept work ends, at its
+# last block's time, or, for runs restored from the snapshot (whose files carry the checkout's times and
+# whose later blocks are lost), at the snapshot's time in pauses.csv.
 if [ -f "$run/parts.csv" ]; then
-  python3 - "$run" <<'PY'
+  python3 - "$run" "$restored" <<'PY'
 import csv, datetime, pathlib, sys
-run = pathlib.Path(sys.argv[1])
+run, restored = pathlib.Path(sys.argv[1]), sys.argv[2] == "1"
 rows = list(csv.DictReader(open(run / "parts.csv")))
 closed = {r["start_utc"] for r in rows if r["event"] in ("end", "killed")}
-last = max(p.stat().st_mtime for p in run.glob("runs/*/blocks.csv"))
-end = datetime.datetime.fromtimestamp(last, datetime.timezone.utc)
+if restored:
+    snapshots = [r["utc"] for r in csv.DictReader(open(run / "pauses.csv")) if r["why"].startswith("snapshot")]
+    end = datetime.datetime.strptime(snapshots[-1], "%Y-%m-%dT%H:%M:%SZ").replace(tzinfo=datetime.timezone.utc)
+else:
+    last = max(p.stat().st_mtime for p in run.glob("runs/*/blocks.csv"))
+    end = datetime.datetime.fromtimestamp(last, datetime.timezone.utc)
 with open(run / "parts.csv", "a", newline="") as f:
     for r in rows:
         if r["event"] == "start" and r["start_utc"] not in closed:
