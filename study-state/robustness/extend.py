@@ -15,8 +15,9 @@ config.json records, and a run behind it is resumed to it. The phase is read fro
 run is evaluated once, at the length where extending stops, unless extensions.csv records an
 evaluation at that length (or, at the planned length, the sweep's done.json does). Every train and
 evaluate gets a row in runs/robustness/extensions.csv (run, action, from and to step, UTC start and
-end, wall time, exit status, commit, CPU), its output goes to runs/robustness/extensions/, and
-``--dry-run`` prints the decisions and runs nothing.
+end, wall time, exit status, commit, CPU: part.sh's STUDY_CPU, which carries cpuinfo's family and
+model), its output goes to runs/robustness/extensions/, and ``--dry-run`` prints the decisions and
+runs nothing.
 """
 
 from __future__ import annotations
@@ -89,7 +90,7 @@ def side_by_side(sweep: Path, action: str, jobs: list[tuple[Path, list[str], int
         row = dict(
             zip(
                 COLUMNS,
-                (run.name, action, lo, hi, start, utc(), round(time.time() - t0), rc, commit, cpu()[0]),
+                (run.name, action, lo, hi, start, utc(), round(time.time() - t0), rc, commit, os.environ.get("STUDY_CPU") or cpu()[0]),
             )
         )
         path = sweep / LOG

@@ -10,7 +10,10 @@ cd "${STUDY_CLONE:-/work/robustness-study}"
 out=runs/robustness; mkdir -p "$out"
 log="$out/parts.csv"
 [ -f "$log" ] || echo "event,commit,start_utc,end_utc,wall_s,exit,cpu" > "$log"
-commit=$(git rev-parse --short HEAD); cpu=$(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | sed 's/^ *//')
+# The CPU as main's deep.hardware.cpu() names it: the guests show a bare "AMD EPYC" for every Zen.
+field() { grep -m1 "^$1\s*:" /proc/cpuinfo | cut -d: -f2 | sed 's/^ *//'; }
+commit=$(git rev-parse --short HEAD); cpu="$(field 'model name') (family $(field 'cpu family'), model $(field model))"
+export STUDY_CPU="$cpu"  # extend.py's rows name the same CPU
 start=$(date -u +%FT%TZ); t0=$(date +%s)
 echo "start,$commit,$start,,,,\"$cpu\"" >> "$log"
 .venv/bin/ramu sweep robustness --out "$out" --no-progress >> "$out/sweep.log" 2>&1
