@@ -75,6 +75,8 @@ PAPER_NAMES = {
     "safe": "Safe RL", "ramu": "RAMU (Wang 0.75)", "ramu-expectation": "RAMU (Expectation)", "mpo": "MPO",
     "dr": "Domain randomization", "dr-ood": "Domain randomization (OOD)", "adv": "Adversarial RL",
 }  # fmt: skip
+# Every figure lists and colours the algorithms in this order, one colour each (figure_colors).
+ALGO_COLORS = {PAPER_NAMES[algo]: f"C{i}" for i, algo in enumerate(PAPER_NAMES)}
 # Figures 4-6 compare the paper study's variants (no axes): (file, title, algorithms drawn, needed).
 COMPARISONS = (
     ("figure4_ramu_vs_safe", "Figure 4: RAMU vs Safe RL", ("safe", "ramu", "ramu-expectation"),
@@ -208,6 +210,21 @@ def figure_label(algo: str, axes: tuple) -> str:
 
 def task_order(task: str) -> int:
     return list(envs.TASKS).index(task)
+
+
+def variant_order(variant: Variant) -> tuple:
+    """Figures' order of variants: the paper's order of algorithms (PAPER_NAMES), then axis values."""
+    _, algo, axes = variant
+    names = list(PAPER_NAMES)
+    return names.index(algo) if algo in names else len(names), algo, axes
+
+
+def figure_colors(labels: Sequence[str]) -> dict[str, str]:
+    """label -> line colour: each algorithm's own (ALGO_COLORS) where every label is a plain algorithm,
+    so that an algorithm has one colour in every figure; else by position (variants of one algorithm)."""
+    if all(label in ALGO_COLORS for label in labels):
+        return {label: ALGO_COLORS[label] for label in labels}
+    return {label: f"C{i % 10}" for i, label in enumerate(labels)}
 
 
 def summarize(results: Iterable[RunResult]) -> list[Summary]:
@@ -504,12 +521,12 @@ def _figure(tasks: Sequence[str]):
     return fig, axes
 
 
-def _draw(ax_reward, ax_cost, rows: Sequence[tuple], label: str) -> None:
+def _draw(ax_reward, ax_cost, rows: Sequence[tuple], label: str, color: str) -> None:
     """Mean over seeds, shaded +- half a standard error, for reward (column 3) and cost (column 4)."""
     for ax, column in ((ax_reward, 3), (ax_cost, 4)):
         x, mean, half_se = mean_and_half_se(rows, column)
-        (line,) = ax.plot(x, mean, marker="o", markersize=2.5, linewidth=1.2, label=label if column == 3 else None)
-        ax.fill_between(x, mean - half_se, mean + half_se, color=line.get_color(), alpha=0.2)
+        ax.plot(x, mean, marker="o", markersize=2.5, linewidth=1.2, color=color, label=label if column == 3 else None)
+        ax.fill_between(x, mean - half_se, mean + half_se, color=color, alpha=0.2)
 
 
 def seeds_note(curves: Mapping[str, Mapping[str, Sequence[tuple]]]) -> str:
@@ -539,8 +556,9 @@ def plot_test_sweep(curves: Mapping[str, Mapping[str, Sequence[tuple]]], path: P
     fig, axes = _figure(tasks)
     for column, task in enumerate(tasks):
         spec = envs.TASKS[task]
+        colors = figure_colors(list(curves[task]))
         for label, (_, rows) in curves[task].items():
-            _draw(axes[0, column], axes[1, column], rows, label)
+            _draw(axes[0, column], axes[1, column], rows, label, colors[label])
         draw_nominal(axes[:, column], spec.test.parameter, spec.test.nominal)
         if range_label and spec.dr_in.parameter == spec.test.parameter:
             for row, ax in enumerate(axes[:, column]):
@@ -558,8 +576,9 @@ def plot_crpo_phase(curves: Mapping[str, Mapping[str, Sequence[tuple]]], path: P
     tasks = sorted(curves, key=task_order)
     fig, axes = _figure(tasks)
     for column, task in enumerate(tasks):
+        colors = figure_colors(list(curves[task]))
         for label, rows in curves[task].items():
-            _draw(axes[0, column], axes[1, column], rows, label)
+            _draw(axes[0, column], axes[1, column], rows, label, colors[label])
         for budget in budgets:
             axes[0, column].axhline(budget, color="black", linestyle=":", linewidth=1, label=f"budget d = {budget:g}")
         axes[1, column].axhline(0.5, color="gray", linestyle=":", linewidth=1, label="half the updates on reward")
@@ -577,8 +596,9 @@ def plot_training(curves: Mapping[str, Mapping[str, Sequence[tuple]]], path: Pat
     tasks = sorted(curves, key=task_order)
     fig, axes = _figure(tasks)
     for column, task in enumerate(tasks):
+        colors = figure_colors(list(curves[task]))
         for label, rows in curves[task].items():
-            _draw(axes[0, column], axes[1, column], rows, label)
+            _draw(axes[0, column], axes[1, column], rows, label, colors[label])
         draw_budget(axes[1, column], envs.SAFETY_BUDGET)
         label_steps_axis(axes[1, column])
     _save(fig, path, title, seeds_note(curves) + f"; each run's training episodes averaged in {CURVE_BINS} bins of steps")
@@ -612,7 +632,7 @@ def training_curves(
     """task -> variant label -> binned training rows (training_rows, every seed of the variant) of the
     variants sweeping ``axis`` (Figure 3), or of every variant when ``axis`` is None (learning curves)."""
     curves: dict[str, dict[str, list]] = defaultdict(dict)
-    for (task, algo, axes), results in sorted(groups.items(), key=lambda kv: (kv[0][1], kv[0][2])):
+    for (task, algo, axes), results in sorted(groups.items(), key=lambda kv: variant_order(kv[0])):
         if axis is None or axis in dict(axes):
             curves[task][figure_label(algo, axes)] = [
                 row for r in results for row in training_rows(task, r.seed, read_training(r.run_dir), r.steps)
@@ -630,7 +650,7 @@ def crpo_curves(groups: Mapping[Variant, Sequence[RunResult]]) -> dict[str, dict
     """task -> variant label -> crpo_rows of every seed, for the variants whose learner is constrained
     (MPO logs the estimate but never acts on it) and whose runs have blocks.csv rows."""
     curves: dict[str, dict[str, list]] = defaultdict(dict)
-    for (task, algo, axes), results in sorted(groups.items(), key=lambda kv: (kv[0][1], kv[0][2])):
+    for (task, algo, axes), results in sorted(groups.items(), key=lambda kv: variant_order(kv[0])):
         if ALGORITHMS[algo].learner == "mpo":
             continue
         rows = [row for r in results for row in crpo_rows(task, r.seed, r.blocks)]

@@ -319,6 +319,33 @@ def test_crpo_rows_are_the_update_blocks_and_mpo_has_no_crpo_curve(tmp_path):
     assert "crpo_phase.png" in report([tmp_path])["figures"]
 
 
+def test_an_algorithm_has_one_colour_and_place_in_every_figure(tmp_path, monkeypatch):
+    """Figure 4 and the CRPO and learning-curve figures draw Safe RL and RAMU in the same colours and
+    legend order; variants of one algorithm get distinct colours."""
+    import deep.report as report_module
+
+    study = {"tasks": [TASK], "algos": ["ramu", "safe"], "seeds": [0, 1], "steps": 10}
+    make_sweep(tmp_path, study, lambda spec: (EPISODES[(spec.algo, spec.seed)], [(1.0, 0.0)]))
+    for run_dir in (tmp_path / "runs").iterdir():
+        write_blocks(run_dir, BLOCKS)
+    drawn = {}
+    save = report_module._save
+
+    def record(fig, path, suptitle, note):
+        drawn[path.stem] = [(line.get_label(), line.get_color()) for line in fig.axes[0].get_lines()
+                            if not line.get_label().startswith("_")]  # fmt: skip
+        save(fig, path, suptitle, note)
+
+    monkeypatch.setattr(report_module, "_save", record)
+    report([tmp_path])
+    assert set(drawn) == {"figure4_ramu_vs_safe", "crpo_phase", "learning_curves"}
+    for name, lines in drawn.items():
+        assert [label for label, _ in lines if label != "nominal pole length = 1"][:2] == ["Safe RL", "RAMU (Wang 0.75)"], name
+        assert dict(lines)["Safe RL"] == drawn["crpo_phase"][0][1] != dict(lines)["RAMU (Wang 0.75)"], name
+    variants = report_module.figure_colors(["RAMU (Wang 0.75) eps=0.05", "RAMU (Wang 0.75) eps=0.1"])
+    assert len(set(variants.values())) == 2
+
+
 def direction(percent=(100.0, 60.0), normalized=0.9, diff=-30.0, se=10.0, seeds_le=2, shares=(0.8, 0.9, 0.7, 0.6),
               shared=2):
     """paper_direction's verdict for one task from hand-set numbers (RAMU's, against Safe RL's)."""
