@@ -75,11 +75,23 @@ def test_committed_runs_trained_their_recorded_length_and_were_evaluated_complet
     extended (``ramu train --resume --steps``, recorded there and in docs/results.md); its training
     log has every episode exactly once up to that length, and its blocks.csv every block. Its
     evaluation holds every test environment of its grid (the task's test range, evenly spaced) with
-    the study's number of episodes each."""
+    the study's number of episodes each. A run longer than its study's length was extended, and the
+    study's extensions.csv (written by the study's extension script) records its training to that
+    length and its evaluation there, each with exit 0."""
+    extensions = []
+    if (RESULTS / name / "extensions.csv").exists():
+        with open(RESULTS / name / "extensions.csv", newline="") as f:
+            extensions = [row for row in csv.DictReader(f) if row["exit"] == "0"]
     for run_dir in sorted((RESULTS / name / "runs").iterdir()):
         spec = json.loads((run_dir / "spec.json").read_text())
         config = RunConfig.load(run_dir)
-        assert config.steps >= spec["train"]["steps"], run_dir.name
+        extended = {(row["action"], int(row["to_step"])) for row in extensions if row["run"] == run_dir.name}
+        if config.steps == spec["train"]["steps"]:
+            assert not extended, run_dir.name
+        else:
+            assert config.steps > spec["train"]["steps"], run_dir.name
+            assert max((step for action, step in extended if action == "train"), default=None) == config.steps, run_dir.name
+            assert ("evaluate", config.steps) in extended, run_dir.name
         with open(run_dir / "episodes.csv", newline="") as f:
             ends = [int(row["step"]) for row in csv.DictReader(f)]
         assert ends == list(range(config.episode_steps, config.steps + 1, config.episode_steps)), run_dir.name
