@@ -355,9 +355,11 @@ def paper_direction(summary: Sequence[Summary], rows: Sequence[Mapping], compari
     COLLAPSED_REWARD. Inconclusive: a run of either not past the early phase (or without the
     blocks to tell), both safe on every test environment, the outer-cost difference within one
     standard error (or no standard error: one seed), or no normalized reward. Verdict, the first that
-    applies: "inconclusive" for a run in the early phase (the plan tests nothing there), "does not
-    agree", "inconclusive" for the other reasons, "agrees clearly", "agrees", else "mixed" (some of
-    (a)-(c) fail, no disagreement). Every other reason that holds is named after the first.
+    applies: "inconclusive" for a run in the early phase (the plan tests nothing there; each such run
+    is named, with its share and length), "does not agree", "inconclusive" for the other reasons,
+    "agrees clearly", "agrees", else "mixed" (some of (a)-(c) fail, no disagreement). Every other
+    reason that holds is named after the first. (b) failing alone never gives "mixed": a higher outer
+    cost is either more than one standard error higher or within one.
     """
     found = []
     table = {(r.task, r.variant): r for r in summary}
@@ -369,8 +371,8 @@ def paper_direction(summary: Sequence[Summary], rows: Sequence[Mapping], compari
         diff, se, norm = c["outer_cost_diff"], c["outer_cost_se"], ramu.normalized_reward
         if diff is None:  # the task's DR range is not over its test parameter: no outer environments
             continue
-        shares = [r["reward_share"] for r in rows
-                  if r["task"] == task and r["variant"] in ("ramu", "safe") and r["seed"] not in ("mean", "se")]  # fmt: skip
+        runs = [r for r in rows if r["task"] == task and r["variant"] in ("ramu", "safe") and r["seed"] not in ("mean", "se")]
+        shares = [r["reward_share"] for r in runs]
         criteria = {"a": ramu.percent_safe >= safe.percent_safe, "b": diff <= 0.0,
                     "c": norm is not None and norm >= MODERATE_REWARD}  # fmt: skip
         shared, le = c["seeds_shared"], c["seeds_outer_cost_le"]
@@ -379,7 +381,7 @@ def paper_direction(summary: Sequence[Summary], rows: Sequence[Mapping], compari
             (f"outer cost higher by more than one standard error ({diff:.1f} > {_fmt(se)})", se is not None and diff > se),
             (f"normalized reward {_fmt(norm, 3)} < {COLLAPSED_REWARD}", norm is not None and norm < COLLAPSED_REWARD),
         ) if holds]  # fmt: skip
-        early = any(x is None or not x >= PAST_EARLY_PHASE for x in shares)  # NaN counts as not past
+        early = [r for r in runs if r["reward_share"] is None or not r["reward_share"] >= PAST_EARLY_PHASE]  # NaN: not past
         unclear = [why for why, holds in (
             ("both within budget on every test environment", ramu.percent_safe == safe.percent_safe == 100.0),
             ("no standard error of the outer-cost difference (a single seed)", se is None),
@@ -388,8 +390,8 @@ def paper_direction(summary: Sequence[Summary], rows: Sequence[Mapping], compari
             ("normalized reward undefined (Safe RL's mean reward is 0)", norm is None),
         ) if holds]  # fmt: skip
         if early:  # the plan tests nothing in CRPO's early phase: the runs are to be extended first
-            verdict = ("inconclusive: a run is not past CRPO's early phase (or has no blocks to tell)"
-                       + "".join(f"; also {why}" for why in against + unclear))  # fmt: skip
+            verdict = ("inconclusive: a run is not past CRPO's early phase (or has no blocks to tell): "
+                       + ", ".join(map(_early_run, early)) + "".join(f"; also {why}" for why in against + unclear))  # fmt: skip
         elif against:
             verdict = "does not agree: " + "; ".join(against) + "".join(f"; also {why}" for why in unclear)
         elif unclear:
@@ -403,6 +405,12 @@ def paper_direction(summary: Sequence[Summary], rows: Sequence[Mapping], compari
                       "normalized_reward": norm, "seeds": (le, shared),
                       "reward_shares": shares})  # fmt: skip
     return found
+
+
+def _early_run(row: Mapping) -> str:
+    """A run of the analysis rows the early-phase verdict names, e.g. "ramu seed 1 (reward share 0.42 at 127,000 steps)"."""
+    steps = f" at {row['steps']:,} steps" if row.get("steps") is not None else ""
+    return f"{row['variant']} seed {row['seed']} (reward share {_fmt(row['reward_share'], 2)}{steps})"
 
 
 def direction_markdown(found: Sequence[Mapping]) -> str:

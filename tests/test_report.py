@@ -351,7 +351,7 @@ def direction(percent=(100.0, 60.0), normalized=0.9, diff=-30.0, se=10.0, seeds_
     """paper_direction's verdict for one task from hand-set numbers (RAMU's, against Safe RL's)."""
     summary = [Summary(TASK, "ramu", "ramu", 2, 21, percent[0], 100.0, normalized, 10.0, 100.0),
                Summary(TASK, "safe", "safe", 2, 21, percent[1], 110.0, 1.0, 20.0, 100.0)]  # fmt: skip
-    rows = [{"task": TASK, "variant": v, "seed": k % 2, "reward_share": share}
+    rows = [{"task": TASK, "variant": v, "seed": k % 2, "reward_share": share, "steps": 100_000}
             for k, (v, share) in enumerate(zip(("ramu", "ramu", "safe", "safe"), shares))]  # fmt: skip
     rows += [{"task": TASK, "variant": "ramu", "seed": "mean", "reward_share": None}]  # not a run: ignored
     comparison = {"task": TASK, "variant": "ramu", "baseline": "safe", "outer_cost_diff": diff, "outer_cost_se": se,
@@ -372,8 +372,10 @@ def test_paper_direction_reads_the_plans_criteria_in_its_order():
     assert direction(normalized=0.6) == "mixed: (c) fails"  # a moderate cost is >= 0.7; collapsed < 0.5
     assert direction(percent=(50.0, 60.0)) == "mixed: (a) fails"
     assert direction(percent=(100.0, 100.0)).startswith("inconclusive: both within budget")
+    assert direction(diff=5.0) == "inconclusive: outer-cost difference within one standard error (|5.0| <= 10.0)"
     early = direction(shares=(0.8, 0.4, 0.7, 0.6), normalized=0.4)  # one run below half its updates on reward
-    assert early.startswith("inconclusive: a run is not past CRPO's early phase")
+    assert early.startswith("inconclusive: a run is not past CRPO's early phase (or has no blocks to tell): "
+                            "ramu seed 1 (reward share 0.40 at 100,000 steps);")  # fmt: skip
     assert "also normalized reward 0.400 < 0.5" in early
     assert direction(shares=(0.8, None, 0.7, 0.6)).startswith("inconclusive: a run is not past")  # no blocks.csv
     assert direction(shares=(0.5, 0.5, 0.5, 0.5)) == "agrees clearly"  # exactly half counts as past
