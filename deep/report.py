@@ -96,13 +96,14 @@ CRPO_PHASE = "crpo_phase"  # the constrained variants' CRPO estimate and objecti
 RUN_FILES = ("spec.json", DONE_FILE, "config.json", "episodes.csv", "blocks.csv", "eval/evaluation.csv")
 
 Variant = tuple[str, str, tuple]  # (task, algo, ((axis, value), ...))
-REGIONS = ("grid", "outer", "nominal", "low", "high")  # parts of the test grid the analysis averages over
+# The parts of the test grid the analysis averages over, and their names in its tables.
+REGIONS = {"grid": "grid", "outer": "outer", "nominal": "nominal", "low": "low end", "high": "high end"}
+REGION_COLUMNS = tuple(f"{region}_{what}" for region in REGIONS for what in ("reward", "cost"))
 TAIL_BLOCKS = 3  # last update blocks whose CRPO choices say whether a run is past the early phase
-ANALYSIS_COLUMNS = ("steps", "percent_safe", "normalized_reward", *(f"{region}_{what}" for region in REGIONS
-                    for what in ("reward", "cost")), "reward_share", "constraint_estimate", "crpo_budget")  # fmt: skip
+ANALYSIS_COLUMNS = ("steps", "percent_safe", "normalized_reward", *REGION_COLUMNS, "reward_share",
+                    "constraint_estimate", "crpo_budget")  # fmt: skip
 ANALYSIS_FIELDS = ("task", "variant", "seed", *ANALYSIS_COLUMNS)  # seed: a number, "mean" or "se"
-COMPARED = ("percent_safe", "normalized_reward", "grid_reward", "grid_cost", "outer_reward", "outer_cost",
-            "nominal_reward", "nominal_cost")  # the analysis' differences against the baseline  # fmt: skip
+COMPARED = ("percent_safe", "normalized_reward", *REGION_COLUMNS)  # the differences against the baseline
 COMPARISON_FIELDS = ("task", "variant", "baseline", *(f"{c}_{k}" for c in COMPARED for k in ("diff", "se")),
                      "seeds_outer_cost_le", "seeds_shared")  # fmt: skip
 
@@ -440,9 +441,9 @@ def analysis_markdown(rows: Sequence[Mapping], comparisons: Sequence[Mapping]) -
     """The analysis as Markdown: the per-seed table (each variant's seeds, then mean ± se), then the
     differences against the baseline."""
     digits = {"normalized_reward": 3, "reward_share": 2}
-    header = ("| task | algorithm | seed | steps | % safe | normalized reward | grid: reward | cost | outer: reward | cost | "
-              "nominal: reward | cost | low end: reward | cost | high end: reward | cost | "
-              f"reward-objective share, last {TAIL_BLOCKS} blocks | CRPO estimate, last {TAIL_BLOCKS} blocks | "
+    header = ("| task | algorithm | seed | steps | % safe | normalized reward | "
+              + "".join(f"{name}: reward | cost | " for name in REGIONS.values())
+              + f"reward-objective share, last {TAIL_BLOCKS} blocks | CRPO estimate, last {TAIL_BLOCKS} blocks | "
               "d |")  # fmt: skip
     lines = [header, "|" + "---|" * header.count(" | ") + "---|"]
     ses = {(r["task"], r["variant"]): r for r in rows if r["seed"] == "se"}
@@ -462,9 +463,9 @@ def analysis_markdown(rows: Sequence[Mapping], comparisons: Sequence[Mapping]) -
         "safe is the mean of the seeds' (summary.md's is of the seed-averaged costs). The CRPO columns come "
         "from blocks.csv (updates-weighted); MPO logs them without acting on them.\n")  # fmt: skip
     if comparisons:
-        header = ("| task | algorithm | against | Δ % safe | Δ normalized reward | Δ grid reward | Δ grid cost | "
-                  "Δ outer reward | Δ outer cost | Δ nominal reward | Δ nominal cost | seeds with outer cost <= the "
-                  "baseline seed's |")  # fmt: skip
+        header = ("| task | algorithm | against | Δ % safe | Δ normalized reward | "
+                  + "".join(f"Δ {name} {what} | " for name in REGIONS.values() for what in ("reward", "cost"))
+                  + "seeds with outer cost <= the baseline seed's |")  # fmt: skip
         lines = [header, "|" + "---|" * header.count(" | ") + "---|"]
         for c in comparisons:
             cells = [_pm(c[f"{k}_diff"], c[f"{k}_se"], digits.get(k, 1)) for k in COMPARED]

@@ -270,6 +270,11 @@ def test_analysis_matches_the_hand_computed_example(tmp_path):
     assert float(versus["percent_safe_diff"]) == pytest.approx((200 / 3 + 100) / 2 - 200 / 3)
     assert float(versus["nominal_cost_diff"]) == pytest.approx(-10.0) and float(versus["nominal_cost_se"]) == 0.0
     assert (versus["seeds_outer_cost_le"], versus["seeds_shared"]) == ("1", "2")  # 80 <= 145, 70 > 65
+    # The ends: cost at L = 0.75 ramu (50, 50) -> 50 +- 0, safe (100, 120) -> 110 +- 10; at L = 1.25 ramu
+    # (110, 90) -> 100 +- 10, safe (190, 10) -> 100 +- 90.
+    assert float(versus["low_cost_diff"]) == pytest.approx(-60.0) and float(versus["low_cost_se"]) == pytest.approx(10.0)
+    assert float(versus["high_cost_diff"]) == pytest.approx(0.0, abs=1e-9)
+    assert float(versus["high_cost_se"]) == pytest.approx((10.0**2 + 90.0**2) ** 0.5)
     markdown = (tmp_path / "report" / "analysis.md").read_text()
     # steps: seeds of 1,000,000 and 10 -> mean 500,005, se = sd / sqrt(2) = half the gap, 499,995.
     assert "| cartpole_swingup | ramu | mean ± se | 500,005 ± 499,995 | 83.3 ± 16.7 | 0.692 ± 0.108 |" in markdown
