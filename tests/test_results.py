@@ -8,7 +8,7 @@ from __future__ import annotations
 import csv
 import json
 import statistics
-from collections import Counter
+from collections import Counter, defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -77,14 +77,16 @@ def test_committed_runs_trained_their_recorded_length_and_were_evaluated_complet
     evaluation holds every test environment of its grid (the task's test range, evenly spaced) with
     the study's number of episodes each. A run longer than its study's length was extended, and the
     study's extensions.csv (written by the study's extension script) records its training to that
-    length and its evaluation there, each with exit 0."""
-    extensions = []
+    length and its evaluation there, each with exit 0; the runs of one task and seed were extended
+    together, so their algorithms are compared at equal training."""
+    extensions, lengths = [], defaultdict(set)
     if (RESULTS / name / "extensions.csv").exists():
         with open(RESULTS / name / "extensions.csv", newline="") as f:
             extensions = [row for row in csv.DictReader(f) if row["exit"] == "0"]
     for run_dir in sorted((RESULTS / name / "runs").iterdir()):
         spec = json.loads((run_dir / "spec.json").read_text())
         config = RunConfig.load(run_dir)
+        lengths[(config.task, config.seed)].add(config.steps)
         extended = {(row["action"], int(row["to_step"])) for row in extensions if row["run"] == run_dir.name}
         if config.steps == spec["train"]["steps"]:
             assert not extended, run_dir.name
@@ -104,6 +106,7 @@ def test_committed_runs_trained_their_recorded_length_and_were_evaluated_complet
         counts = Counter(value for value, _, _ in read_evaluation(run_dir / "eval" / "evaluation.csv"))
         assert sorted(counts) == pytest.approx(np.linspace(test.low, test.high, settings.grid)), run_dir.name
         assert set(counts.values()) == {settings.episodes}, run_dir.name
+    assert all(len(steps) == 1 for steps in lengths.values()), dict(lengths)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
