@@ -157,19 +157,24 @@ def test_rerun_of_one_committed_run_lands_in_the_committed_seed_band(tmp_path):
     assert low <= cost <= high, f"mean cost {cost:.1f} outside the committed band [{low:.1f}, {high:.1f}]"
 
 
-@pytest.mark.parametrize("name", IN_PROGRESS)
-def test_state_of_a_study_in_progress_is_the_shipped_study_and_resumes(name):
-    """The committed state of a sweep still running (study-state/<study>/sweep) is the shipped
-    study's, so the study's TOML cannot change under it unnoticed; every run in it was trained by the
-    pinned commit only; and every checkpoint passes the checks ``ramu train --resume`` makes before it
-    writes anything: its config is config.json's, its step within the run's length, and the logs hold
-    at least the bytes it recorded."""
-    study, sweep_dir = load_study(name), STATE / name / "sweep"
-    assert_is_shipped_study(sweep_dir / "study.json", study)
-    pinned = (STATE / name / "PINNED").read_text().strip()
-    run_dirs = sorted((sweep_dir / "runs").iterdir())
-    assert run_dirs and {d.name for d in run_dirs} <= {spec.run_id for spec in study.runs()}
-    for run_dir in run_dirs:
-        record = json.loads((run_dir / "config.json").read_text())
-        assert all(pinned.startswith(c) for c in [record["commit"]] + [r["commit"] for r in record["resume_history"]])
-        check_checkpoint(RunConfig.load(run_dir), run_dir, load_checkpoint(run_dir / "checkpoint.pt"))
+def test_state_of_the_studies_in_progress_is_the_shipped_study_and_resumes():
+    """study-state/ holds exactly the sweeps still running (IN_PROGRESS), none of them also committed
+    as results. The committed state of each (study-state/<study>/sweep) is the shipped study's, so the
+    study's TOML cannot change under it unnoticed; every run in it was trained by the pinned commit
+    only; and every checkpoint passes the checks ``ramu train --resume`` makes before it writes
+    anything: its config is config.json's, its step within the run's length, and the logs hold at
+    least the bytes it recorded."""
+    in_state = sorted(d.name for d in STATE.iterdir() if d.is_dir()) if STATE.exists() else []
+    assert in_state == sorted(IN_PROGRESS)
+    assert not set(IN_PROGRESS) & set(COMMITTED)
+    for name in IN_PROGRESS:
+        study, sweep_dir = load_study(name), STATE / name / "sweep"
+        assert_is_shipped_study(sweep_dir / "study.json", study)
+        pinned = (STATE / name / "PINNED").read_text().strip()
+        run_dirs = sorted((sweep_dir / "runs").iterdir())
+        assert run_dirs and {d.name for d in run_dirs} <= {spec.run_id for spec in study.runs()}
+        for run_dir in run_dirs:
+            record = json.loads((run_dir / "config.json").read_text())
+            commits = [record["commit"]] + [r["commit"] for r in record["resume_history"]]
+            assert all(pinned.startswith(c) for c in commits), run_dir.name
+            check_checkpoint(RunConfig.load(run_dir), run_dir, load_checkpoint(run_dir / "checkpoint.pt"))
