@@ -41,8 +41,9 @@ with open(run / "parts.csv", "a", newline="") as f:
     for r in rows:
         if r["event"] == "start" and r["start_utc"] not in closed:
             start = datetime.datetime.strptime(r["start_utc"], "%Y-%m-%dT%H:%M:%SZ").replace(tzinfo=datetime.timezone.utc)
-            wall = int((end - start).total_seconds())
-            csv.writer(f).writerow(["killed", r["commit"], r["start_utc"], end.strftime("%Y-%m-%dT%H:%M:%SZ"), wall, "", r["cpu"]])
+            stop = max(end, start)  # a snapshot older than the part: none of its work was kept
+            wall = int((stop - start).total_seconds())
+            csv.writer(f).writerow(["killed", r["commit"], r["start_utc"], stop.strftime("%Y-%m-%dT%H:%M:%SZ"), wall, "", r["cpu"]])
 PY
 fi
 # Compiled kernels cut short by a kill can be left truncated in Inductor's cache: compile afresh.
