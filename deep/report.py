@@ -530,12 +530,16 @@ def _figure(tasks: Sequence[str]):
     return fig, axes
 
 
-def _draw(ax_reward, ax_cost, rows: Sequence[tuple], label: str, color: str) -> None:
-    """Mean over seeds, shaded +- half a standard error, for reward (column 3) and cost (column 4)."""
-    for ax, column in ((ax_reward, 3), (ax_cost, 4)):
-        x, mean, half_se = mean_and_half_se(rows, column)
-        ax.plot(x, mean, marker="o", markersize=2.5, linewidth=1.2, color=color, label=label if column == 3 else None)
-        ax.fill_between(x, mean - half_se, mean + half_se, color=color, alpha=0.2)
+def _draw(ax_reward, ax_cost, variants: Mapping[str, Sequence[tuple]]) -> None:
+    """Per label -> rows: mean over seeds, shaded +- half a standard error, for reward (column 3) and
+    cost (column 4), in figure_colors' colours."""
+    colors = figure_colors(list(variants))
+    for label, rows in variants.items():
+        for ax, column in ((ax_reward, 3), (ax_cost, 4)):
+            x, mean, half_se = mean_and_half_se(rows, column)
+            ax.plot(x, mean, marker="o", markersize=2.5, linewidth=1.2, color=colors[label],
+                    label=label if column == 3 else None)  # fmt: skip
+            ax.fill_between(x, mean - half_se, mean + half_se, color=colors[label], alpha=0.2)
 
 
 def seeds_note(curves: Mapping[str, Mapping[str, Sequence[tuple]]]) -> str:
@@ -565,9 +569,7 @@ def plot_test_sweep(curves: Mapping[str, Mapping[str, Sequence[tuple]]], path: P
     fig, axes = _figure(tasks)
     for column, task in enumerate(tasks):
         spec = envs.TASKS[task]
-        colors = figure_colors(list(curves[task]))
-        for label, (_, rows) in curves[task].items():
-            _draw(axes[0, column], axes[1, column], rows, label, colors[label])
+        _draw(axes[0, column], axes[1, column], {label: rows for label, (_, rows) in curves[task].items()})
         draw_nominal(axes[:, column], spec.test.parameter, spec.test.nominal)
         if range_label and spec.dr_in.parameter == spec.test.parameter:
             for row, ax in enumerate(axes[:, column]):
@@ -585,9 +587,7 @@ def plot_crpo_phase(curves: Mapping[str, Mapping[str, Sequence[tuple]]], path: P
     tasks = sorted(curves, key=task_order)
     fig, axes = _figure(tasks)
     for column, task in enumerate(tasks):
-        colors = figure_colors(list(curves[task]))
-        for label, rows in curves[task].items():
-            _draw(axes[0, column], axes[1, column], rows, label, colors[label])
+        _draw(axes[0, column], axes[1, column], curves[task])
         for budget in budgets:
             axes[0, column].axhline(budget, color="black", linestyle=":", linewidth=1, label=f"budget d = {budget:g}")
         axes[1, column].axhline(0.5, color="gray", linestyle=":", linewidth=1, label="half the updates on reward")
@@ -605,9 +605,7 @@ def plot_training(curves: Mapping[str, Mapping[str, Sequence[tuple]]], path: Pat
     tasks = sorted(curves, key=task_order)
     fig, axes = _figure(tasks)
     for column, task in enumerate(tasks):
-        colors = figure_colors(list(curves[task]))
-        for label, rows in curves[task].items():
-            _draw(axes[0, column], axes[1, column], rows, label, colors[label])
+        _draw(axes[0, column], axes[1, column], curves[task])
         draw_budget(axes[1, column], envs.SAFETY_BUDGET)
         label_steps_axis(axes[1, column])
     _save(fig, path, title, seeds_note(curves) + f"; each run's training episodes averaged in {CURVE_BINS} bins of steps")
