@@ -10,9 +10,10 @@ cd "${STUDY_CLONE:-/work/robustness-study}"
 out=runs/robustness; mkdir -p "$out"
 log="$out/parts.csv"
 [ -f "$log" ] || echo "event,commit,start_utc,end_utc,wall_s,exit,cpu" > "$log"
-# The CPU as main's deep.hardware.cpu() names it: the guests show a bare "AMD EPYC" for every Zen.
-field() { grep -m1 "^$1\s*:" /proc/cpuinfo | cut -d: -f2 | sed 's/^ *//'; }
-commit=$(git rev-parse --short HEAD); cpu="$(field 'model name') (family $(field 'cpu family'), model $(field model))"
+# The CPU as the main checkout's deep/hardware.py names it (model name, family, model: the guests show a
+# bare "AMD EPYC" for every Zen); loaded by path, as it needs only the standard library.
+cpu=$(python3 -c 'import importlib.util as u, sys; s = u.spec_from_file_location("hardware", sys.argv[1]); m = u.module_from_spec(s); s.loader.exec_module(m); print(m.cpu()[0])' "$here/../../deep/hardware.py")
+commit=$(git rev-parse --short HEAD)
 export STUDY_CPU="$cpu"  # extend.py's rows name the same CPU
 start=$(date -u +%FT%TZ); t0=$(date +%s)
 echo "start,$commit,$start,,,,\"$cpu\"" >> "$log"
