@@ -1,4 +1,4 @@
-"""Command line: ``ramu train``, ``evaluate``, ``video``, ``plot``, ``sweep``, ``report`` (also
+"""Command line: ``ramu train``, ``evaluate``, ``crpo-estimate``, ``video``, ``plot``, ``sweep``, ``report`` (also
 ``python -m deep.cli``).
 
 See docs/deep.md and docs/reproduction.md.
@@ -20,7 +20,7 @@ from deep.config import (
     EvalSettings,
     RunConfig,
 )
-from deep.io import ERROR_FILE
+from deep.io import ERROR_FILE, atomic_csv
 from deep.process import default_threads, keep_freed_memory
 
 
@@ -96,6 +96,13 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=int, default=0, help="seed of the evaluation episodes")
     ev.add_argument("--out", type=Path, default=None, help="output folder (default RUN_DIR/eval)")
     ev.add_argument("--no-progress", action="store_true")
+
+    est = sub.add_parser("crpo-estimate", help="CRPO's constraint estimate of a run's checkpoint, by when its "
+                         "replay states were stored (why a run stays in the cost phase)")
+    est.add_argument("run_dir", type=Path)
+    est.add_argument("--bucket", type=int, default=10_000, help="steps per row (default 10000)")
+    est.add_argument("--seed", type=int, default=0, help="seed of the sampled actions' noise")
+    est.add_argument("--out", type=Path, default=None, help="also write the rows to this CSV file")
 
     sweep.add_subcommands(sub)
     report.add_subcommands(sub)
@@ -201,6 +208,14 @@ def main(argv: list[str] | None = None) -> int:
                 for k, why in run.failures.items():
                     print(f"ramu: {run_dirs[k]}: {why} (see {run_dirs[k] / ERROR_FILE})", file=sys.stderr)
                 return 1
+        elif args.command == "crpo-estimate":
+            from deep.diagnose import FIELDS, estimate_by_age, format_rows
+
+            rows, estimate, budget = estimate_by_age(args.run_dir, args.bucket, args.seed)
+            print(format_rows(rows, estimate, budget))
+            if args.out is not None:
+                atomic_csv(args.out, FIELDS, ([r[f] for f in FIELDS] for r in rows))
+                print(f"rows: {args.out}")
         else:
             from deep.evaluate import evaluate
 

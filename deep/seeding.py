@@ -28,6 +28,7 @@ STREAMS = {
     "eval_actor": (6, ()),  # the evaluated policy's action noise
     "video_reset": (7, ("tile", "episode")),  # reset seed of video episode k in tile i
     "video_actor": (8, ("tile",)),  # the action noise of video tile i
+    "crpo_estimate": (9, ()),  # ramu crpo-estimate: the noise of the target-policy actions
 }
 
 

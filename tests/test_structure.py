@@ -23,7 +23,7 @@ LAYERS = (
     ("deep.learner", "deep.actor", "deep.curves"),
     ("deep.adversary",),
     ("deep.train",),
-    ("deep.evaluate", "deep.video"),
+    ("deep.evaluate", "deep.video", "deep.diagnose"),
     ("deep.sweep", "deep.report"),
     ("deep.cli", "deep.__main__"),
 )  # fmt: skip
