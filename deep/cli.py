@@ -214,6 +214,7 @@ def main(argv: list[str] | None = None) -> int:
             rows, estimate, budget = estimate_by_age(args.run_dir, args.bucket, args.seed)
             print(format_rows(rows, estimate, budget))
             if args.out is not None:
+                args.out.parent.mkdir(parents=True, exist_ok=True)
                 atomic_csv(args.out, FIELDS, ([r[f] for f in FIELDS] for r in rows))
                 print(f"rows: {args.out}")
         else:

@@ -81,9 +81,10 @@ def test_estimate_is_the_target_cost_critics(tiny_run, tmp_path, capsys):
     rows, estimate, budget = estimate_by_age(run_dir, bucket=EPISODE)
     assert estimate == pytest.approx(20.0) and budget == pytest.approx(10.0)
     assert [r["estimate"] for r in rows] == pytest.approx([20.0] * 3)
-    assert main(["crpo-estimate", str(run_dir), "--bucket", str(EPISODE), "--out", str(tmp_path / "rows.csv")]) == 0
+    out = tmp_path / "new" / "rows.csv"  # its folder is created
+    assert main(["crpo-estimate", str(run_dir), "--bucket", str(EPISODE), "--out", str(out)]) == 0
     assert "20.00 (d = 10: the cost branch)" in capsys.readouterr().out
-    with open(tmp_path / "rows.csv", newline="") as f:
+    with open(out, newline="") as f:
         written = list(csv.DictReader(f))
     assert [float(r["estimate"]) for r in written] == pytest.approx([20.0] * 3)
     assert sum(float(r["share_of_estimate"]) for r in written) == pytest.approx(1.0)
