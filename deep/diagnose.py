@@ -71,6 +71,10 @@ def estimate_by_age(run_dir: Path, bucket: int = 10_000, seed: int = 0, chunk: i
     obs_all, cost_all = buffer["data"]["obs"], buffer["data"]["cost"]
     obs_dim, action_dim = obs_all.shape[1], buffer["data"]["action"].shape[1]
     spec = target_spec_of(config, hp)
+    if not spec.constrained:
+        raise ValueError(f"{run_dir}: algorithm {config.algo!r} has no CRPO constraint to estimate")
+    if int(buffer["size"]) == 0:
+        raise ValueError(f"{run_dir}'s checkpoint holds no replay states")
     learner = Learner(obs_dim, action_dim, spec, hp, "cpu", config.seed)
     learner.load_state_dict(state["learner"])
     step = int(state["collector"]["step"])

@@ -5,6 +5,7 @@ set to a known value."""
 from __future__ import annotations
 
 import csv
+import json
 
 import numpy as np
 import pytest
@@ -95,3 +96,11 @@ def test_bad_bucket_is_refused_by_name(tiny_run, capsys):
         main(["crpo-estimate", str(tiny_run), "--bucket", "0"])
     assert exit_info.value.code == 2
     assert "bucket must be a positive number of steps, got 0" in capsys.readouterr().err
+
+
+def test_an_unconstrained_run_is_refused(tiny_run, tmp_path):
+    config = json.loads((tiny_run / "config.json").read_text())
+    (tmp_path / "config.json").write_text(json.dumps(config | {"algo": "mpo"}))
+    (tmp_path / "checkpoint.pt").symlink_to(tiny_run / "checkpoint.pt")
+    with pytest.raises(ValueError, match="algorithm 'mpo' has no CRPO constraint to estimate"):
+        estimate_by_age(tmp_path)
