@@ -65,14 +65,15 @@ def estimate_by_age(run_dir: Path, bucket: int = 10_000, seed: int = 0, chunk: i
     """
     if bucket < 1:
         raise ValueError(f"bucket must be a positive number of steps, got {bucket}")
+    config = RunConfig.load(run_dir)
+    spec = target_spec_of(config, config.hyperparameters())  # precision does not change the spec
+    if not spec.constrained:  # refused before the (large) checkpoint is read
+        raise ValueError(f"{run_dir}: algorithm {config.algo!r} has no CRPO constraint to estimate")
     state = load_checkpoint(Path(run_dir) / "checkpoint.pt")
-    config = dataclasses.replace(RunConfig.load(run_dir), precision=state["config"]["precision"], device="cpu")
+    config = dataclasses.replace(config, precision=state["config"]["precision"], device="cpu")
     hp, buffer = config.hyperparameters(), state["buffer"]
     obs_all, cost_all = buffer["data"]["obs"], buffer["data"]["cost"]
     obs_dim, action_dim = obs_all.shape[1], buffer["data"]["action"].shape[1]
-    spec = target_spec_of(config, hp)
-    if not spec.constrained:
-        raise ValueError(f"{run_dir}: algorithm {config.algo!r} has no CRPO constraint to estimate")
     if int(buffer["size"]) == 0:
         raise ValueError(f"{run_dir}'s checkpoint holds no replay states")
     learner = Learner(obs_dim, action_dim, spec, hp, "cpu", config.seed)
