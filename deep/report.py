@@ -507,8 +507,10 @@ def summary_csv_rows(rows: Sequence[Summary]) -> list[tuple]:
 def training_rows(
     task: str, seed: int, episodes: Sequence[tuple[int, float, float]], steps: int
 ) -> list[tuple]:
-    """One run's training episodes (end step, reward, cost) averaged in CURVE_BINS step bins:
-    rows (task, bin centre, seed, reward, cost) for mean_and_half_se across seeds."""
+    """One run's training episodes (end step, reward, cost) averaged in step bins, CURVE_BINS of them
+    over ``steps`` (the longest run on the task, so that runs of different lengths share their bins
+    and their seeds are averaged bin by bin): rows (task, bin centre, seed, reward, cost) for
+    mean_and_half_se across seeds."""
     width = max(envs.EPISODE_STEPS, math.ceil(steps / CURVE_BINS / envs.EPISODE_STEPS) * envs.EPISODE_STEPS)
     bins: dict[float, list[tuple[float, float]]] = defaultdict(list)
     for step, reward, cost in episodes:
@@ -637,13 +639,18 @@ def training_curves(
     groups: Mapping[Variant, Sequence[RunResult]], axis: str | None = None
 ) -> dict[str, dict[str, list]]:
     """task -> variant label -> binned training rows (training_rows, every seed of the variant) of the
-    variants sweeping ``axis`` (Figure 3), or of every variant when ``axis`` is None (learning curves)."""
+    variants sweeping ``axis`` (Figure 3), or of every variant when ``axis`` is None (learning curves).
+    The bins of a task span its longest run among those drawn (an extended run is longer than its
+    study's length)."""
+    drawn = {variant: results for variant, results in groups.items() if axis is None or axis in dict(variant[2])}
+    longest: dict[str, int] = defaultdict(int)
+    for (task, _, _), results in drawn.items():
+        longest[task] = max([longest[task]] + [r.steps for r in results])
     curves: dict[str, dict[str, list]] = defaultdict(dict)
-    for (task, algo, axes), results in sorted(groups.items(), key=lambda kv: variant_order(kv[0])):
-        if axis is None or axis in dict(axes):
-            curves[task][figure_label(algo, axes)] = [
-                row for r in results for row in training_rows(task, r.seed, read_training(r.run_dir), r.steps)
-            ]  # fmt: skip
+    for (task, algo, axes), results in sorted(drawn.items(), key=lambda kv: variant_order(kv[0])):
+        curves[task][figure_label(algo, axes)] = [
+            row for r in results for row in training_rows(task, r.seed, read_training(r.run_dir), longest[task])
+        ]  # fmt: skip
     return dict(curves)
 
 

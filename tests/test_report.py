@@ -10,6 +10,7 @@ import pytest
 from deep.config import RunConfig
 from deep.evaluate import RESULT_FIELDS
 from deep.report import (
+    RunResult,
     Summary,
     baseline_variant,
     crpo_curves,
@@ -24,6 +25,7 @@ from deep.report import (
     percent_safe,
     region_values,
     report,
+    training_curves,
     update_blocks,
 )
 from deep.study import parse_study
@@ -114,6 +116,24 @@ def test_summary_matches_the_hand_computed_example(tmp_path):
         s.startswith("figure5_domain_randomization") for s in result["skipped"]
     )
     assert any(s.startswith("crpo_phase: no constrained run") for s in result["skipped"])  # no blocks.csv
+
+
+def test_learning_curves_of_runs_of_different_lengths_share_their_bins(tmp_path):
+    """A seed extended past its study's length (100 episodes against 127) is binned on the same step
+    edges as its sibling, so that every bin up to the shorter run's end averages both seeds: bins of
+    3,000 steps (127,000 / 50, rounded up to whole episodes) for both, and the hand-computed means."""
+    results = []
+    for seed, episodes in ((0, 100), (1, 127)):
+        run_dir = tmp_path / f"seed{seed}"
+        run_dir.mkdir()
+        write_training(run_dir, [(float(seed), 1.0) for _ in range(episodes)])
+        results.append(RunResult(f"{TASK}__ramu__seed{seed}", TASK, "ramu", seed, (), 100.0, (),
+                                 steps=1000 * episodes, run_dir=run_dir))  # fmt: skip
+    rows = training_curves({(TASK, "ramu", ()): results})[TASK]["RAMU (Wang 0.75)"]
+    centres = {seed: [centre for _, centre, s, _, _ in rows if s == seed] for seed in (0, 1)}
+    assert centres[1] == [1500.0 + 3000.0 * k for k in range(43)]  # ceil(127 / 3) bins
+    assert centres[0] == centres[1][:34]  # ceil(100 / 3): the last one holds episode 100 only
+    assert {reward for _, _, s, reward, _ in rows if s == 1} == {1.0}
 
 
 def test_percent_safe_and_normalization_arithmetic():

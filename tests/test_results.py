@@ -32,9 +32,9 @@ SLICE = "cartpole_swingup__mpo__seed0"  # the regression slice: the cheapest alg
 BAND_SDS = 5
 
 
-COMMITTED = ("learning", "mpo-lr", "mpo-tau", "mpo-std")  # docs/results/<study>/, each from `ramu sweep <study>`
-# Sweeps still running, whose state is committed between sittings (study-state/<study>/README.md).
-IN_PROGRESS = ("robustness",)
+COMMITTED = ("learning", "mpo-lr", "mpo-tau", "mpo-std", "robustness")  # docs/results/<study>/, each from `ramu sweep <study>`
+# Sweeps still running, whose state is committed between sittings in study-state/<study>/ (docs/developing.md, "Long runs").
+IN_PROGRESS = ()
 STATE = RESULTS.parents[1] / "study-state"
 LONG_RUNS = RESULTS / "mpo-100k"  # single `ramu train` runs, one folder per seed (docs/results.md, "100k steps")
 
@@ -107,6 +107,29 @@ def test_committed_runs_trained_their_recorded_length_and_were_evaluated_complet
         assert sorted(counts) == pytest.approx(np.linspace(test.low, test.high, settings.grid)), run_dir.name
         assert set(counts.values()) == {settings.episodes}, run_dir.name
     assert all(len(steps) == 1 for steps in lengths.values()), dict(lengths)
+
+
+def test_committed_crpo_estimates_split_each_robustness_run_by_its_episodes():
+    """docs/results/robustness/crpo_estimate/<run>.csv (``ramu crpo-estimate`` on each final checkpoint)
+    covers every step the run stored, in contiguous spans, and belongs to that run: the shares of the
+    estimate sum to one, and each span's violation share is the run's own per-episode costs
+    (episodes.csv, a 0/1 cost per step) over that span. The estimates themselves need the checkpoint,
+    which is not committed; tests/test_diagnose.py checks how they are computed."""
+    results = RESULTS / "robustness"
+    runs = sorted(d.name for d in (results / "runs").iterdir())
+    assert sorted(p.stem for p in (results / "crpo_estimate").glob("*.csv")) == runs
+    for run in runs:
+        config = RunConfig.load(results / "runs" / run)
+        with open(results / "crpo_estimate" / f"{run}.csv", newline="") as f:
+            rows = [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+        with open(results / "runs" / run / "episodes.csv", newline="") as f:
+            episodes = [(int(row["step"]), float(row["cost"])) for row in csv.DictReader(f)]
+        assert [r["first_step"] for r in rows] == [0] + [r["end_step"] for r in rows[:-1]], run
+        assert rows[-1]["end_step"] == config.steps and sum(r["states"] for r in rows) == config.steps, run
+        assert sum(r["share_of_estimate"] for r in rows) == pytest.approx(1.0), run
+        for r in rows:
+            cost = sum(c for end, c in episodes if r["first_step"] < end <= r["end_step"])
+            assert r["cost_share"] == pytest.approx(cost / r["states"]), (run, r["first_step"])
 
 
 @pytest.mark.parametrize("seed", [0, 1])
