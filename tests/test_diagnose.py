@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from deep.cli import main
+from deep.curves import read_training
 from deep.diagnose import bucket_rows, buffer_steps, estimate_by_age
 from deep.replay import ReplayBuffer
 from deep.train import RunConfig, train
@@ -60,12 +61,11 @@ def test_bucket_rows_are_the_means_of_their_spans():
 
 def test_violation_shares_match_the_episode_log(tiny_run):
     rows, _, _ = estimate_by_age(tiny_run, bucket=EPISODE)
-    with open(tiny_run / "episodes.csv", newline="") as f:
-        episodes = list(csv.DictReader(f))  # one per EPISODE steps; cost = its violating steps
-    kept = episodes[-len(rows) :]  # the buffer holds the last 150 steps: episodes 2-4
+    costs = [cost for _, _, cost in read_training(tiny_run)]  # one per EPISODE steps: its violating steps
+    kept = costs[-len(rows) :]  # the buffer holds the last 150 steps: episodes 2-4
     assert [r["first_step"] for r in rows] == [50, 100, 150] and all(r["states"] == EPISODE for r in rows)
-    assert [r["cost_share"] * EPISODE for r in rows] == pytest.approx([float(e["cost"]) for e in kept])
-    assert sum(float(e["cost"]) for e in kept) > 0  # the check compared something
+    assert [r["cost_share"] * EPISODE for r in rows] == pytest.approx(kept)
+    assert sum(kept) > 0  # the check compared something
 
 
 def test_estimate_is_the_target_cost_critics(tiny_run, tmp_path, capsys):

@@ -17,6 +17,7 @@ import pytest
 from deep import envs
 from deep.checkpoint import load_checkpoint
 from deep.config import EvalSettings
+from deep.curves import read_training
 from deep.report import load_results, read_evaluation, report
 from deep.study import load_study
 from deep.sweep import study_record, sweep
@@ -122,13 +123,12 @@ def test_committed_crpo_estimates_split_each_robustness_run_by_its_episodes():
         config = RunConfig.load(results / "runs" / run)
         with open(results / "crpo_estimate" / f"{run}.csv", newline="") as f:
             rows = [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
-        with open(results / "runs" / run / "episodes.csv", newline="") as f:
-            episodes = [(int(row["step"]), float(row["cost"])) for row in csv.DictReader(f)]
+        episodes = read_training(results / "runs" / run)  # (end step, reward, cost)
         assert [r["first_step"] for r in rows] == [0] + [r["end_step"] for r in rows[:-1]], run
         assert rows[-1]["end_step"] == config.steps and sum(r["states"] for r in rows) == config.steps, run
         assert sum(r["share_of_estimate"] for r in rows) == pytest.approx(1.0), run
         for r in rows:
-            cost = sum(c for end, c in episodes if r["first_step"] < end <= r["end_step"])
+            cost = sum(c for end, _, c in episodes if r["first_step"] < end <= r["end_step"])
             assert r["cost_share"] == pytest.approx(cost / r["states"]), (run, r["first_step"])
 
 
