@@ -12,7 +12,7 @@ from deep import envs
 from deep.config import ALGOS
 from deep.study import load_study, parse_study, run_id, select, shipped_studies, tomllib
 
-SHIPPED = ("paper", "safety-coeff", "eps", "smoke", "robustness")
+SHIPPED = ("paper", "safety-coeff", "eps", "smoke", "robustness", "narrow")
 PAPER_TASKS = {"cartpole_swingup", "walker_walk", "walker_run", "quadruped_walk", "quadruped_run"}
 
 
@@ -81,6 +81,11 @@ def test_shipped_studies_match_the_issue():
     assert robust.tasks == ("cartpole_swingup",) and robust.algos == ("safe", "ramu")
     assert robust.steps >= 100_000 and len(robust.seeds) >= 2 and robust.evaluate == {"episodes": 10}
     assert not robust.axes and robust.train.get("precision", "fp32") == "fp32"
+    narrow = load_study("narrow")  # the robustness study's settings but the width, seed 0
+    assert (narrow.tasks, narrow.algos, narrow.steps, narrow.evaluate) == (robust.tasks, robust.algos, robust.steps,
+                                                                          robust.evaluate)  # fmt: skip
+    assert narrow.seeds == (0,) and narrow.train == {**robust.train, "hidden": 64} and not narrow.axes
+    assert narrow.keep_checkpoints and narrow.resources == robust.resources
 
 
 def test_run_ids_are_readable_and_stable():
