@@ -2,11 +2,13 @@
 
     .venv/bin/python benchmarks/learner.py [--threads 2] [--updates 60] [--repeats 3] [--steps 3000]
         [--precision fp32 bf16] [--estep-critic pessimistic first] [--algos ramu safe] [--compile]
-        [--members 1 5] [--device cuda] [--quick]
+        [--members 1 5] [--fidelity paper reference] [--hidden 64] [--task cartpole_swingup] [--device cuda]
+        [--quick]
 
 Update shapes are the paper's: batch 256, N = 20 E-step actions, n = 5 perturbed next states
-(RAMU), twin reward and twin cost critics, 3x256 networks, walker_walk dimensions (obs 24,
-actions 6). Every combination of --algos x --precision x --estep-critic x --members (K seeds
+(RAMU), twin reward and twin cost critics, 3 x --hidden (256) networks, the dimensions of --task
+(walker_walk: obs 24, actions 6). Every combination of --algos x --precision x --estep-critic x
+--fidelity (the learner mode, deep/config.py FIDELITIES) x --members (K seeds
 stacked in one learner; the figure is the aggregate, K x updates per second) is timed eager, and
 with --compile also through torch.compile, all learners built first and timed interleaved repeat by
 repeat (side by side in one process). The replay buffer holds random transitions (the update's
@@ -21,6 +23,7 @@ networks and batches (for the test of this script; its figures are not the paper
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import resource
 import statistics
@@ -31,7 +34,7 @@ import torch
 
 from deep import envs
 from deep.actor import Actor, Collector
-from deep.config import PRECISIONS, TWINS, Hyperparameters
+from deep.config import FIDELITIES, PRECISIONS, REFERENCE, TWINS, Hyperparameters
 from deep.learner import Learner
 from deep.process import keep_freed_memory
 from deep.replay import ReplayBuffer
@@ -157,6 +160,8 @@ def main() -> None:
     parser.add_argument("--estep-critic", nargs="+", default=["pessimistic"], choices=TWINS)
     parser.add_argument("--compile", action="store_true", help="also time the torch.compile'd updates (--compile)")
     parser.add_argument("--members", type=int, nargs="+", default=[1], help="seeds stacked per learner (K)")
+    parser.add_argument("--fidelity", nargs="+", default=["paper"], choices=FIDELITIES, help="learner modes")
+    parser.add_argument("--hidden", type=int, default=Hyperparameters.hidden, help="network width (256)")
     parser.add_argument("--floor", action="store_true",
                         help="also print each update's time as a fraction of its matmul floor (FLOPs / bmm speed)")  # fmt: skip
     parser.add_argument("--quick", action="store_true", help="tiny networks (for the test of this script)")
@@ -165,14 +170,20 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     device = torch.cuda.get_device_name() if args.device.startswith("cuda") else "cpu"
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device} ({device})")
-    small = {"hidden": 32, "batch_size": 32, "action_samples": 4} if args.quick else {}
+    small = {"hidden": 32, "batch_size": 32, "action_samples": 4} if args.quick else {"hidden": args.hidden}
+    probe = envs.make(args.task)
+    dims = probe.observation_space.shape[0], probe.action_space.shape[0]
+    print(f"{args.task} dimensions: obs {dims[0]}, actions {dims[1]}; width {small['hidden']}")
     learners = {}
-    for compiled, algo, precision, estep, k in itertools.product(
-        (False, True) if args.compile else (False,), args.algos, args.precision, args.estep_critic, args.members
-    ):
-        name = f"{algo} {precision} {estep}{' compiled' if compiled else ''}{f' K={k}' if k > 1 else ''}"
+    for compiled, algo, precision, estep, fidelity, k in itertools.product(
+        (False, True) if args.compile else (False,), args.algos, args.precision, args.estep_critic, args.fidelity,
+        args.members,
+    ):  # fmt: skip
+        name = (f"{algo} {precision} {estep}{' reference' if fidelity == 'reference' else ''}"
+                f"{' compiled' if compiled else ''}{f' K={k}' if k > 1 else ''}")  # fmt: skip
         hp = Hyperparameters(precision=precision, estep_critic=estep, **small)
-        *learners[name], warmup = make_learner(algo, args.device, compiled, hp, members=k)
+        hp = dataclasses.replace(hp, **REFERENCE) if fidelity == "reference" else hp
+        *learners[name], warmup = make_learner(algo, args.device, compiled, hp, *dims, members=k)
         print(f"{name}: warm-up (3 updates{', compile included' if compiled else ''}) {warmup:.1f} s", flush=True)
     results: dict[str, list[float]] = {f"{name} updates/s": [] for name in learners}
     for r in range(args.repeats):

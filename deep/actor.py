@@ -16,7 +16,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from deep.networks import _STD_OFFSET, MIN_STD, GaussianPolicy, numpy_forward, stack_numpy, to_numpy
+from deep.networks import GaussianPolicy, numpy_forward, numpy_std, stack_numpy, to_numpy
 from deep.seeding import stream_seed
 
 
@@ -49,7 +49,7 @@ class Actor:
     def __init__(self, policies: Sequence[GaussianPolicy], seeds: Sequence[int]) -> None:
         if len(policies) != len(seeds):
             raise ValueError(f"Actor needs one seed per policy, got {len(policies)} policies and {len(seeds)} seeds")
-        self.action_dim = policies[0].action_dim
+        self.action_dim, self.std_head = policies[0].action_dim, policies[0].std_head
         self.generators = [torch.Generator().manual_seed(int(seed)) for seed in seeds]
         zeros = torch.zeros(len(policies), policies[0].obs_dim)
         self.sync(policies, zeros, zeros + 1.0)
@@ -70,8 +70,7 @@ class Actor:
         out = numpy_forward(self.params, x)
         mean = out[:, : self.action_dim]
         if not deterministic:
-            raw_std = out[:, self.action_dim :] + np.float32(_STD_OFFSET)
-            std = np.logaddexp(np.float32(0.0), raw_std) + np.float32(MIN_STD)  # softplus, as gaussian_head
+            std = numpy_std(out[:, self.action_dim :], self.std_head)
             if noise is None:
                 noise = np.concatenate([torch.randn((1, self.action_dim), generator=g).numpy() for g in self.generators])
             mean = mean + std * noise
@@ -91,12 +90,25 @@ class Episode:
 
 @dataclass
 class Collected:
-    """One member's block: transitions as arrays keyed like ``replay.Batch``, discounted returns
-    (steps, 2), finished episodes."""
+    """One member's block: transitions as arrays keyed like ``replay.Batch``, running discounted
+    returns (steps, 2), finished episodes, and the rewards-to-go (rows, 2) of every step of the
+    episodes that finished in the block (``rewards_to_go``; rows of earlier blocks included)."""
 
     rows: dict[str, np.ndarray]
     returns: np.ndarray
     episodes: list[Episode]
+    episode_returns: np.ndarray
+
+
+def rewards_to_go(signals: np.ndarray, gamma: float) -> np.ndarray:
+    """Forward discounted sums G_t = sum_{k >= t} gamma^(k - t) x_k of one episode's signals (T, 2),
+    the statistic the authors' code normalises its critics with (scipy.signal.lfilter there)."""
+    out = np.empty_like(signals, dtype=np.float64)
+    acc = np.zeros(signals.shape[1:])
+    for t in range(len(signals) - 1, -1, -1):
+        acc = signals[t] + gamma * acc
+        out[t] = acc
+    return out
 
 
 @dataclass
@@ -121,6 +133,9 @@ class Collector:
     totals: list[list[float]] = field(default_factory=list)  # per member: reward, cost, length
     returns: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # discounted, reward and cost
     active: list[bool] = field(default_factory=list)
+    # Per member, the (reward, cost) of every step of the episode in progress (for rewards_to_go);
+    # empty at an episode start, where every checkpoint is taken.
+    signals: list[list[tuple[float, float]]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         k = len(self.envs)
@@ -131,6 +146,7 @@ class Collector:
         self.totals = self.totals or [[0.0, 0.0, 0.0] for _ in range(k)]
         self.returns = self.returns if len(self.returns) else np.zeros((k, 2))
         self.active = self.active or [True] * k
+        self.signals = self.signals or [[] for _ in range(k)]
 
     @property
     def at_episode_start(self) -> bool:
@@ -154,6 +170,7 @@ class Collector:
         not_done_rows = np.empty((k, steps), np.float32)
         returns = np.empty((k, steps, 2))
         finished: list[list[Episode]] = [[] for _ in range(k)]
+        to_go: list[list[np.ndarray]] = [[] for _ in range(k)]
         with single_threaded():
             noise = np.stack([torch.randn((steps, act_dim), generator=g).numpy() for g in actor.generators], axis=1)
         members = [m for m in range(k) if self.active[m]]
@@ -165,6 +182,7 @@ class Collector:
                 if self.obs[m] is None:
                     self.obs[m], _ = envs[m].reset(seed=stream_seed("train_reset", self.seeds[m], self.episodes[m]))
                     self.returns[m] = 0.0
+                    self.signals[m] = []
                 x[m] = self.obs[m]
             with np.errstate(invalid="ignore", over="ignore") if quiet else nullcontext():
                 actions = actor.act(x, noise=noise[t])
@@ -177,6 +195,7 @@ class Collector:
                 ret = self.returns[m]
                 ret[0], ret[1] = reward + gamma * ret[0], cost + gamma * ret[1]
                 returns[m, t] = ret
+                self.signals[m].append((reward, cost))
                 totals = self.totals[m]
                 totals[0] += reward
                 totals[1] += cost
@@ -187,10 +206,13 @@ class Collector:
                 if terminated or truncated or cut or totals[2] >= self.max_episode_steps:
                     episode = Episode(self.episodes[m], self.step, totals[0], totals[1], int(totals[2]))
                     finished[m].append(episode)
+                    to_go[m].append(rewards_to_go(np.asarray(self.signals[m], dtype=np.float64), gamma))
+                    self.signals[m] = []
                     self.episodes[m], self.obs[m], self.totals[m] = self.episodes[m] + 1, None, [0.0, 0.0, 0.0]
                 if on_step is not None and m == members[0]:
                     on_step(episode)
         fields_ = {"obs": obs_rows, "action": action_rows, "reward": reward_rows, "cost": cost_rows,
                    "next_obs": next_rows, "not_done": not_done_rows}  # fmt: skip
-        return [Collected({f: v[m] for f, v in fields_.items()}, returns[m], finished[m]) if self.active[m] else None
-                for m in range(k)]  # fmt: skip
+        return [Collected({f: v[m] for f, v in fields_.items()}, returns[m], finished[m],
+                          np.concatenate(to_go[m]) if to_go[m] else np.zeros((0, 2)))
+                if self.active[m] else None for m in range(k)]  # fmt: skip

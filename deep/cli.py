@@ -14,8 +14,10 @@ from pathlib import Path
 from deep import curves, envs, report, rundir, sweep, video
 from deep.config import (
     ALGOS,
+    FIDELITIES,
     PRECISION_CHOICES,
     PROCESS_FIELDS,
+    RISK_WEIGHTINGS,
     TWINS,
     EvalSettings,
     RunConfig,
@@ -79,6 +81,12 @@ def _parser() -> argparse.ArgumentParser:
                        help="compute dtype of the update's network passes: fp32 (default, reference), bf16 "
                        "(mixed precision: float32 weights, Adam, risk, temperature solve and losses) or auto (bf16 "
                        "where the hardware has bf16 units, else fp32; what ran is recorded in config.json)")
+    train.add_argument("--fidelity", choices=FIDELITIES,
+                       help=f"the learner: paper (this project's) or reference (the authors' code; docs/deep.md, "
+                            f"'Learner fidelity'; {d('fidelity')})")
+    train.add_argument("--risk-weighting", choices=RISK_WEIGHTINGS,
+                       help=f"RAMU's risk estimator: sorted (the paper's) or unsorted-2023 (the authors' first "
+                            f"published code; {d('risk_weighting')})")
     speed.add_argument("--estep-critic", choices=TWINS,
                        help="E-step / CRPO / adversary values: pessimistic twins (default, reference) or twin 0 "
                        "only (first: half the E-step critic pass)")

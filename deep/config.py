@@ -53,6 +53,12 @@ PRECISIONS = ("fp32", "bf16")  # compute dtype of the update's network passes (d
 # the run starts and recorded in its config.json.
 PRECISION_CHOICES = (*PRECISIONS, "auto")
 TWINS = ("pessimistic", "first")  # how the E-step combines the critic twins (deep/networks.py)
+# The learner around RAMU's math: "paper" (this project's reading of the paper) or "reference" (the
+# authors' published code, each of the differences in docs/deep.md, "Learner fidelity").
+FIDELITIES = ("paper", "reference")
+# How the n risk weights meet the n samples: "sorted" (the paper's estimator, ramu_ref.sample_risk) or
+# "unsorted-2023" (the authors' first published code, ramu_ref.sample_risk_unsorted_2023).
+RISK_WEIGHTINGS = ("sorted", "unsorted-2023")
 
 
 def discounted_budget(episode_budget: float, episode_length: int, gamma: float) -> float:
@@ -86,15 +92,42 @@ class Hyperparameters:
     # max cost) or "first" (twin 0 of each objective: half the largest critic pass, not the reference).
     estep_critic: str = "pessimistic"
     precision: str = "fp32"  # compute dtype of the network passes: "fp32" or "bf16" (PRECISIONS)
+    risk_weighting: str = "sorted"  # RISK_WEIGHTINGS
+    # The learner's structure (FIDELITIES); the numbers below that differ between the modes take
+    # REFERENCE's values in "reference" mode (RunConfig.hyperparameters).
+    fidelity: str = "paper"
+    init_temperature: float = 1.0  # E-step temperatures (objective, action penalty) before the first solve
+    layer_norm_eps: float = 1e-5  # F.layer_norm's default
+    adam_eps: float = 1e-8
+    grad_clip_eps: float = 1e-6  # scale = min(1, grad_clip / (norm + grad_clip_eps)), torch's clip_grad_norm_
 
     def __post_init__(self) -> None:
-        if self.estep_critic not in TWINS:
-            raise ValueError(f"estep_critic must be one of {', '.join(TWINS)}, got {self.estep_critic!r}")
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+        for name, choices in (("estep_critic", TWINS), ("precision", PRECISIONS), ("fidelity", FIDELITIES),
+                              ("risk_weighting", RISK_WEIGHTINGS)):  # fmt: skip
+            if getattr(self, name) not in choices:
+                raise ValueError(f"{name} must be one of {', '.join(choices)}, got {getattr(self, name)!r}")
+
+    @property
+    def reference(self) -> bool:
+        """Whether the learner is the authors' (``fidelity="reference"``)."""
+        return self.fidelity == "reference"
 
 
 PAPER = Hyperparameters()
+# The authors' code's values where they differ from PAPER's (robust_safe_rl at commit 2d742f5; the
+# table in docs/deep.md, "Learner fidelity"). Their duals and temperatures are softplus-raw variables
+# initialised to soft_value(x) = log(expm1(x)) for x < 100, else x.
+REFERENCE = {
+    "fidelity": "reference",
+    "init_temperature": 10.0,
+    "layer_norm_eps": 1e-3,  # Keras LayerNormalization's default
+    "adam_eps": 1e-7,  # Keras Adam's default, added outside the bias correction (deep/learner.py)
+    "grad_clip_eps": 0.0,  # tf.clip_by_global_norm
+    "init_log_alpha_mean": math.log(math.expm1(10.0)),
+    "init_log_alpha_std": 100.0,
+    "obs_std_floor": 1e-8,
+    "return_std_floor": 1e-8,
+}
 USER_PREFIX = "user:"  # a risk spec naming a registered user distortion, e.g. "user:sqrt"
 USER_DISTORTIONS: dict[str, ramu_ref.Distortion] = {}
 
@@ -160,6 +193,8 @@ class RunConfig:
     compile: bool = False  # torch.compile the update's losses (faster after a ~30-40 s compile)
     precision: str = PAPER.precision  # fp32 (reference) or bf16
     estep_critic: str = PAPER.estep_critic  # E-step / CRPO twins: pessimistic (reference) or first (faster)
+    fidelity: str = PAPER.fidelity  # the learner: "paper" or "reference" (the authors' code), FIDELITIES
+    risk_weighting: str = PAPER.risk_weighting  # RAMU's risk estimator: "sorted" or "unsorted-2023"
     # Quick-run knobs (paper values by default): network width, batch size, E-step actions.
     hidden: int = PAPER.hidden
     batch_size: int = PAPER.batch_size
@@ -225,9 +260,19 @@ class RunConfig:
             raise ValueError(f"--device must be cpu or cuda, got {self.device!r}")
         if self.precision not in PRECISION_CHOICES:
             raise ValueError(f"--precision must be one of {', '.join(PRECISION_CHOICES)}, got {self.precision!r}")
-        if self.estep_critic not in TWINS:
-            raise ValueError(f"--estep-critic must be one of {', '.join(TWINS)}, got {self.estep_critic!r}")
-        for flags, uses in ((("risk_reward", "risk_cost"), "risk"), (("eps", "samples"), "perturbed")):
+        for name, choices in (("estep_critic", TWINS), ("fidelity", FIDELITIES), ("risk_weighting", RISK_WEIGHTINGS)):
+            if getattr(self, name) not in choices:
+                flag = f"--{name.replace('_', '-')}"
+                raise ValueError(f"{flag} must be one of {', '.join(choices)}, got {getattr(self, name)!r}")
+        if self.fidelity == "reference":
+            if self.algorithm.adversary:
+                raise ValueError(f"--fidelity reference is not available for --algo {self.algo}: its adversary "
+                                 "learner has the paper mode only")  # fmt: skip
+            if self.init_log_alpha_std != RunConfig.init_log_alpha_std:
+                raise ValueError("--init-log-alpha-std is a paper-mode knob; --fidelity reference starts the std "
+                                 f"dual at the authors' {REFERENCE['init_log_alpha_std']:g}")  # fmt: skip
+        for flags, uses in ((("risk_reward", "risk_cost"), "risk"), (("risk_weighting",), "risk"),
+                             (("eps", "samples"), "perturbed")):  # fmt: skip
             given = [f for f in flags if getattr(self, f) != getattr(RunConfig, f)]
             if given and not getattr(self.algorithm, uses):
                 users = " or ".join(a for a, spec in ALGORITHMS.items() if getattr(spec, uses))
@@ -247,8 +292,9 @@ class RunConfig:
     def hyperparameters(self) -> Hyperparameters:
         """The paper's hyperparameters with this run's knobs."""
         knobs = ("hidden", "batch_size", "action_samples", "learning_rate", "tau", "init_log_alpha_std",
-                 "estep_critic", "precision")  # fmt: skip
-        return dataclasses.replace(PAPER, **{k: getattr(self, k) for k in knobs})
+                 "estep_critic", "precision", "risk_weighting")  # fmt: skip
+        hp = dataclasses.replace(PAPER, **{k: getattr(self, k) for k in knobs})
+        return dataclasses.replace(hp, **REFERENCE) if self.fidelity == "reference" else hp
 
     @classmethod
     def load(cls, run_dir: Path) -> RunConfig:
@@ -263,6 +309,9 @@ class RunConfig:
             raise ValueError(f"{path}: expected a JSON object, got {type(data).__name__}")
         # Runs from before the option used twin 0 in the E-step: a resume continues them as they were.
         data.setdefault("estep_critic", "first")
+        # ... and were the paper's learner with the sorted risk estimator.
+        data.setdefault("fidelity", "paper")
+        data.setdefault("risk_weighting", "sorted")
         known = {f.name for f in fields(cls)}
         try:
             return cls(**{k: v for k, v in data.items() if k in known})

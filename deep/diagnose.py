@@ -21,7 +21,7 @@ from deep.config import RunConfig
 from deep.learner import Learner
 from deep.seeding import stream_seed
 from deep.train import target_spec_of
-from deep.update import compute_dtype, estep_values, normalize
+from deep.update import compute_dtype, estep_values, normalize, value_scale
 
 FIELDS = ("first_step", "end_step", "states", "estimate", "share_of_estimate", "cost_share")
 
@@ -89,7 +89,7 @@ def estimate_by_age(run_dir: Path, bucket: int = 10_000, seed: int = 0, chunk: i
             obs = normalize(obs_all[slots_t[i : i + chunk]], member)
             mean, std = nets.target_policy(obs, compute_dtype(hp))
             noise = torch.randn((hp.action_samples, *mean.shape), generator=generator)
-            q.append(estep_values(nets.target_critics, obs, mean + std * noise, hp, objective=1).mean(dim=0))
+            q.append(estep_values(nets.target_critics, obs, mean + std * noise, hp, 1, value_scale(member, hp)).mean(dim=0))
     values = torch.cat(q).double().numpy()
     rows = bucket_rows(steps, values, cost_all[slots_t].double().numpy(), bucket)
     return rows, float(values.mean()), spec.budget

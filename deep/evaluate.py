@@ -40,7 +40,7 @@ def load_actor(run_dir: Path) -> tuple[RunConfig, Actor, int]:
         raise ValueError(f"{run_dir} has no policy.pt yet (the run has not reached a checkpoint)")
     state = load_checkpoint(path)
     env = envs.make(config.task)
-    policy = GaussianPolicy(env.observation_space.shape[0], env.action_space.shape[0], config.hidden)
+    policy = GaussianPolicy(env.observation_space.shape[0], env.action_space.shape[0], config.hidden, config.fidelity)
     policy.load_state_dict(state["policy"])
     actor = Actor([policy], [stream_seed("eval_actor", config.seed)])
     actor.sync([policy], state["obs_mean"][None], state["obs_std"][None])

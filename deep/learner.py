@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import functools
+import math
 import warnings
 from collections.abc import Sequence
 
@@ -21,10 +22,16 @@ from torch import nn
 from torch.func import functional_call, stack_module_state, vmap
 
 import ramu_ref
+from deep import mpo, update
 from deep.config import Hyperparameters
 from deep.networks import Critics, GaussianPolicy
 from deep.replay import Batch
-from deep.update import METRICS, OBJECTIVES, Networks, Noise, State, TargetSpec, losses, sample_noise
+from deep.update import METRICS, OBJECTIVES, Networks, Noise, State, TargetSpec, sample_noise
+
+# What MemberNetworks.forward runs: the paper mode's one-pass update, or one of the reference mode's
+# three phases (deep/update.py).
+PHASES = {"losses": update.losses, "critic": update.critic_phase, "estep": update.estep_phase,
+          "policy": update.policy_phase}  # fmt: skip
 
 
 class MemberNetworks(nn.Module):
@@ -38,13 +45,18 @@ class MemberNetworks(nn.Module):
     def networks(self) -> Networks:
         return Networks(self.policy, self.target_policy, self.critics, self.target_critics)
 
-    def forward(self, state: State, batch: Batch, noise: Noise) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        return losses(self.networks(), state, batch, noise, self.spec, self.hp)
+    def forward(self, *args, phase: str = "losses"):
+        if phase == "policy":  # the policy phase needs no TargetSpec
+            return PHASES[phase](self.networks(), *args, self.hp)
+        return PHASES[phase](self.networks(), *args, self.spec, self.hp)
 
 
-def stacked_losses(template: MemberNetworks, members: int, compile: bool = False, cuda_graphs: bool = False):
-    """``losses`` of K members at once: f(params {name: (K, ...)}, state, batch, noise, each with a
-    leading K axis) -> (loss (K,), log temperatures (K, 2), metrics (K, len(METRICS))).
+def stacked_losses(
+    template: MemberNetworks, members: int, compile: bool = False, cuda_graphs: bool = False, phase: str = "losses"
+):  # fmt: skip
+    """``losses`` (or another of ``PHASES``) of K members at once: f(params {name: (K, ...)}, state,
+    batch, noise, each with a leading K axis) -> (loss (K,), log temperatures (K, 2), metrics
+    (K, len(METRICS))) for ``losses``; each phase's outputs with a leading K axis.
 
     ``losses`` runs under ``torch.func.vmap``, so every member's temperature solve, CRPO choice,
     normaliser and risk weights stay its own by construction (the batched matmuls see K x the
@@ -53,8 +65,8 @@ def stacked_losses(template: MemberNetworks, members: int, compile: bool = False
     them (the noise is drawn outside, from the members' generators).
     """
 
-    def member(params, state, batch, noise):
-        return functional_call(template, params, (state, batch, noise))
+    def member(params, *args):
+        return functional_call(template, params, args, {"phase": phase})
 
     # K = 1 is the stack of one, but vmap's per-op batching rules cost ~20% of an eager update on
     # CPU (benchmarks/README.md), so it calls the same function on member 0 and restores the axis.
@@ -75,13 +87,14 @@ def _unsqueeze(tree):
     return pytree.tree_map(lambda t: t.unsqueeze(0), tree)
 
 
-def clip_grad_norms_(grads: list[torch.Tensor], max_norm: float) -> torch.Tensor:
+def clip_grad_norms_(grads: list[torch.Tensor], max_norm: float, eps: float = 1e-6) -> torch.Tensor:
     """``torch.nn.utils.clip_grad_norm_``'s rule per member: grads [(K, ...)] -> member k's tensors
-    scaled by min(1, max_norm / (||g_k|| + 1e-6)), ||g_k|| the 2-norm over all of its tensors.
-    Returns the norms (K,) before clipping. In place, no host sync."""
+    scaled by min(1, max_norm / (||g_k|| + eps)), ||g_k|| the 2-norm over all of its tensors
+    (eps = 0: ``tf.clip_by_global_norm``'s rule). Returns the norms (K,) before clipping. In place,
+    no host sync."""
     norms = torch.stack([torch.linalg.vector_norm(g.flatten(1), dim=1) for g in grads])  # (P, K)
     total = torch.linalg.vector_norm(norms, dim=0)
-    scale = (max_norm / (total + 1e-6)).clamp(max=1.0)
+    scale = (max_norm / (total + eps)).clamp(max=1.0)
     torch._foreach_mul_(grads, [scale.view(-1, *[1] * (g.dim() - 1)) for g in grads])
     return total
 
@@ -103,11 +116,50 @@ def initial_log_alphas(hp: Hyperparameters, action_dim: int, device: torch.devic
 
 
 def mpo_adam(hp: Hyperparameters, policy: list, log_alphas: torch.Tensor, critics: list | None = None):
-    """One fused Adam (one kernel per group: 4.5 -> 1.1 ms per step for one member's parameters on 2
-    CPU cores, benchmarks/README.md) with groups [critics,] policy, duals."""
+    """One Adam with groups [critics,] policy, duals: torch's fused Adam in paper mode (one kernel per
+    group: 4.5 -> 1.1 ms per step for one member's parameters on 2 CPU cores, benchmarks/README.md),
+    ``KerasAdam`` in reference mode. A parameter without a gradient is not stepped, so the reference
+    mode's critic and actor steps each step their own groups."""
     groups = [] if critics is None else [{"params": critics, "lr": hp.learning_rate}]
     groups += [{"params": policy, "lr": hp.learning_rate}, {"params": [log_alphas], "lr": hp.dual_learning_rate}]
-    return torch.optim.Adam(groups, fused=True)
+    if hp.reference:
+        return KerasAdam(groups, eps=hp.adam_eps)
+    return torch.optim.Adam(groups, fused=True, eps=hp.adam_eps)
+
+
+class KerasAdam(torch.optim.Optimizer):
+    """Adam as Keras (the authors' TensorFlow) steps it: with t the step,
+        m <- m + (1 - b1) (g - m),  v <- v + (1 - b2) (g^2 - v),
+        p <- p - lr sqrt(1 - b2^t) / (1 - b1^t) m / (sqrt(v) + eps),
+    so eps is added to the uncorrected sqrt(v) (torch adds it to sqrt(v / (1 - b2^t))): the same
+    update as torch's Adam with eps / sqrt(1 - b2^t) in place of eps. The state (step, exp_avg,
+    exp_avg_sq) has torch Adam's layout, so checkpoints and stacking treat it alike. No host sync."""
+
+    def __init__(self, params, lr: float = 1e-3, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-7) -> None:
+        super().__init__(params, {"lr": lr, "betas": betas, "eps": eps})
+
+    @torch.no_grad()
+    def step(self, closure=None):
+        for group in self.param_groups:
+            params = [p for p in group["params"] if p.grad is not None]
+            if not params:
+                continue
+            (b1, b2), lr, eps = group["betas"], group["lr"], group["eps"]
+            for p in params:
+                if not self.state[p]:
+                    self.state[p] = {"step": torch.zeros((), dtype=torch.float32, device=p.device),
+                                     "exp_avg": torch.zeros_like(p), "exp_avg_sq": torch.zeros_like(p)}  # fmt: skip
+            states = [self.state[p] for p in params]
+            grads = [p.grad for p in params]
+            m, v = [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states]
+            steps = [s["step"] for s in states]
+            torch._foreach_add_(steps, 1.0)
+            torch._foreach_lerp_(m, grads, 1.0 - b1)
+            torch._foreach_lerp_(v, torch._foreach_mul(grads, grads), 1.0 - b2)
+            for param, mean, second, t in zip(params, m, v, steps):
+                alpha = lr * torch.sqrt(1.0 - b2**t) / (1.0 - b1**t)
+                param.sub_(alpha * mean / (second.sqrt() + eps))
+        return None
 
 
 class MetricSums:
@@ -182,17 +234,23 @@ class Learner:
         self.members = [alias_parameters(m, self.params, i).networks() for i, m in enumerate(members)]
         self.nets = self.members[0]
         template = copy.deepcopy(members[0]).to("meta")
-        self.cuda_graphs = compile and self.device.type == "cuda"
-        self.losses = stacked_losses(template, k, compile, self.cuda_graphs)
+        # Reference mode solves its temperatures on the host between two graphs: no CUDA-graph capture.
+        self.cuda_graphs = compile and self.device.type == "cuda" and not hp.reference
+        if hp.reference:
+            self.phases = {phase: stacked_losses(template, k, compile, False, phase)
+                           for phase in ("critic", "estep", "policy")}  # fmt: skip
+        else:
+            self.losses = stacked_losses(template, k, compile, self.cuda_graphs)
         dev = {"device": self.device, "dtype": torch.float32}
         self.log_alphas = initial_log_alphas(hp, action_dim, self.device).repeat(k, 1, 1).requires_grad_(True)
         group = lambda prefix: [p for n, p in self.params.items() if n.startswith(prefix)]  # noqa: E731
         self.optimizer = mpo_adam(hp, group("policy."), self.log_alphas, critics=group("critics."))
-        self.polyak_pairs = (group("target_critics.") + group("target_policy."), group("critics.") + group("policy."))
+        self.polyak_critics = (group("target_critics."), group("critics."))
+        self.polyak_policy = (group("target_policy."), group("policy."))
         self.obs_mean = torch.zeros(k, obs_dim, **dev)
         self.obs_std = torch.ones(k, obs_dim, **dev)
         self.return_std = torch.ones(k, OBJECTIVES, **dev)
-        self.log_temperatures = torch.zeros(k, 2, **dev)
+        self.log_temperatures = torch.full((k, 2), math.log(hp.init_temperature), **dev)
         self.eps_temperatures = torch.tensor([hp.eps_kl, hp.eps_penalty], **dev).repeat(k, 1)
         self.kl_bounds = torch.tensor([[hp.eps_mean / action_dim], [hp.eps_std / action_dim]], **dev).repeat(k, 1, 1)
         self.risk_weights = tuple(
@@ -205,9 +263,9 @@ class Learner:
     def _init_networks(self, seed: int) -> Networks:
         """A single learner's networks for ``seed`` (targets start as copies, without gradients)."""
         torch.manual_seed(seed)
-        obs_dim, action_dim, hidden = self.obs_dim, self.action_dim, self.hp.hidden
-        policy = GaussianPolicy(obs_dim, action_dim, hidden).to(self.device)
-        critics = Critics(obs_dim, action_dim, OBJECTIVES, hidden).to(self.device)
+        obs_dim, action_dim, hidden, fidelity = self.obs_dim, self.action_dim, self.hp.hidden, self.hp.fidelity
+        policy = GaussianPolicy(obs_dim, action_dim, hidden, fidelity).to(self.device)
+        critics = Critics(obs_dim, action_dim, OBJECTIVES, hidden, fidelity).to(self.device)
         nets = Networks(policy, copy.deepcopy(policy), critics, copy.deepcopy(critics))
         for target in (nets.target_policy, nets.target_critics):
             target.requires_grad_(False)
@@ -245,17 +303,59 @@ class Learner:
         hp, dims = self.hp, (self.obs_dim, self.action_dim)
         noise = [sample_noise(self.spec, hp, *dims, g) for g in self.generators]
         stack = lambda items: pytree.tree_map(lambda *t: torch.stack(t), *items)  # noqa: E731
+        if hp.reference:
+            return self._reference_update(stack(batches), stack(noise))
         if self.cuda_graphs:  # a new iteration: the previous replay's outputs may be overwritten
             torch.compiler.cudagraph_mark_step_begin()
         loss, log_temperatures, metrics = self.losses(self.params, self.stacked_state(), stack(batches), stack(noise))
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.sum().backward()
-        clip_grad_norms_([p.grad for p in self.optimizer.param_groups[1]["params"]], hp.grad_clip)
-        self.optimizer.step()
+        self._step(loss)
         with torch.no_grad():
-            torch._foreach_lerp_(*self.polyak_pairs, hp.tau)
+            torch._foreach_lerp_(self.polyak_critics[0] + self.polyak_policy[0],
+                                 self.polyak_critics[1] + self.polyak_policy[1], hp.tau)  # fmt: skip
         self.log_temperatures = log_temperatures.detach().clone()  # a copy: it outlives a CUDA-graph replay
         self.metrics.add(metrics)
+
+    def _step(self, loss: torch.Tensor) -> None:
+        """Backward ``loss`` (K,), clip the policy's gradients per member, step what has gradients."""
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.sum().backward()
+        policy_grads = [p.grad for p in self.optimizer.param_groups[1]["params"] if p.grad is not None]
+        if policy_grads:
+            clip_grad_norms_(policy_grads, self.hp.grad_clip, self.hp.grad_clip_eps)
+        self.optimizer.step()
+
+    def _reference_update(self, batch: Batch, noise: Noise) -> None:
+        """The authors' order: critics step, target critics Polyak; then the E-step on the stepped
+        target critics with the temperatures solved by SLSQP on the host (one device-to-host copy of
+        the E-step values per update), the policy and duals step, the target policy Polyak."""
+        hp, state = self.hp, self.stacked_state()
+        critic_loss, actions, mean_target, std_target = self.phases["critic"](self.params, state, batch, noise)
+        self._step(critic_loss)
+        with torch.no_grad():
+            torch._foreach_lerp_(*self.polyak_critics, hp.tau)
+        e_step_q, estimate, cost_branch, q_reward = self.phases["estep"](self.params, state, batch, actions)
+        self.log_temperatures = self.slsqp_temperatures(e_step_q)
+        loss, weights_kl, diag = self.phases["policy"](
+            self.params, state, batch, actions, mean_target, std_target, e_step_q, self.log_temperatures
+        )
+        self._step(loss)
+        with torch.no_grad():
+            torch._foreach_lerp_(*self.polyak_policy, hp.tau)
+        metrics = torch.stack([
+            update.metric_vector(critic_loss[k], diag["policy_loss"][k], self.log_temperatures[k], weights_kl[k],
+                                 {key: v[k] for key, v in diag.items()}, q_reward[k], estimate[k], cost_branch[k])
+            for k in range(self.k)
+        ])  # fmt: skip
+        self.metrics.add(metrics)
+
+    def slsqp_temperatures(self, e_step_q: torch.Tensor) -> torch.Tensor:
+        """(K, 2) log temperatures solved per member and objective by ``mpo.slsqp_temperature``, each
+        from its previous temperature: e_step_q (K, 2, N, B)."""
+        q = e_step_q.detach().cpu().numpy()
+        start = self.log_temperatures.exp().cpu().numpy().astype(np.float64)
+        eps = self.eps_temperatures.cpu().numpy().astype(np.float64)
+        solved = [[mpo.slsqp_temperature(q[k, i], eps[k, i], start[k, i]) for i in range(2)] for k in range(self.k)]
+        return torch.tensor(solved, dtype=torch.float64).log().to(device=self.device, dtype=torch.float32)
 
     @property
     def metric_sums(self) -> torch.Tensor:

@@ -9,15 +9,43 @@ bisection bracket, for a fixed number of iterations, entirely with tensor ops (n
 
 M-step: weighted maximum likelihood with decoupled per-dimension KL trust regions between the target
 policy and the online policy (mean and std separately), enforced by softplus Lagrange multipliers.
+
+Reference mode (the authors' code) solves the same dual in eta with SciPy's SLSQP on the host, stopped
+early as their code stops it (``slsqp_temperature``), and maximises the full likelihood.
 """
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
+import scipy.optimize
+import scipy.special
 import torch
 
 LOG_TEMPERATURE_BOUNDS = (math.log(1e-8), math.log(1e4))
+# The authors' temperature solve (robust_safe_rl/algs/update_algs/mpo.py): SLSQP from the previous
+# temperature, tol 1e-3, at most 10 iterations, eta in [1e-6, 1e3].
+SLSQP_BOUNDS, SLSQP_TOL, SLSQP_MAXITER = (1e-6, 1e3), 1e-3, 10
+
+
+def temperature_dual(eta: float | np.ndarray, q: np.ndarray, eps_kl: float) -> np.ndarray:
+    """g(eta) = eta (eps_KL + mean_b [logsumexp_i(Q_bi / eta) - log N]) in float64: q (N, B)."""
+    z = q / eta
+    return eta * (np.mean(scipy.special.logsumexp(z, axis=0) - math.log(q.shape[0])) + eps_kl)
+
+
+def slsqp_temperature(q: np.ndarray, eps_kl: float, start: float) -> float:
+    """The authors' E-step temperature: ``scipy.optimize.minimize(g, [start], method="SLSQP",
+    bounds=[SLSQP_BOUNDS], tol=SLSQP_TOL, options={"maxiter": SLSQP_MAXITER})`` (gradient by SciPy's
+    finite differences), from the previous solve's eta. It stops well short of the optimum where the
+    dual is flat: for the action penalty, whose slope at eta = 10 is at most eps_penalty = 1e-3 = tol,
+    it stops at its start (tests/test_deep_mpo.py). q (N, B) float32 values to maximise."""
+    result = scipy.optimize.minimize(
+        temperature_dual, np.array([start], dtype=np.float64), args=(np.asarray(q), eps_kl), method="SLSQP",
+        bounds=[SLSQP_BOUNDS], tol=SLSQP_TOL, options={"maxiter": SLSQP_MAXITER},
+    )  # fmt: skip
+    return float(result.x[0])
 
 
 def weights_and_kl(q: torch.Tensor, log_temperature: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -104,8 +132,13 @@ def m_step_losses(
     std: torch.Tensor,
     log_alphas: torch.Tensor,
     kl_bounds: torch.Tensor,
+    likelihood: str = "decoupled",
 ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
-    """Decoupled weighted-ML policy loss and the Lagrange-dual loss (Abdolmaleki et al. 2018, eq. 9-10).
+    """Weighted-ML policy loss and the Lagrange-dual loss (Abdolmaleki et al. 2018, eq. 9-10).
+
+    ``likelihood="decoupled"``: -sum_i w_i [log N(a_i; mu, s_t) + log N(a_i; mu_t, s)] (online mean
+    with the target std, plus the target mean with the online std); ``"full"`` (the authors' code):
+    -sum_i w_i log N(a_i; mu, s), the online policy alone. Both averaged over the states.
 
     Args:
         actions: (N, B, A) sampled (unclipped) actions; weights: (N, B) E-step weights.
@@ -115,9 +148,14 @@ def m_step_losses(
     Returns:
         (policy_loss, dual_loss, diagnostics with kl_mean, kl_std (A,) and alphas (2, A)).
     """
-    log_prob_mean = gaussian_log_prob(actions, mean, std_target).sum(dim=-1)  # (N, B): fixed std
-    log_prob_std = gaussian_log_prob(actions, mean_target, std).sum(dim=-1)  # (N, B): fixed mean
-    ml_loss = -(weights * (log_prob_mean + log_prob_std)).sum(dim=0).mean()
+    if likelihood == "full":
+        ml_loss = -(weights * gaussian_log_prob(actions, mean, std).sum(dim=-1)).sum(dim=0).mean()
+    elif likelihood == "decoupled":
+        log_prob_mean = gaussian_log_prob(actions, mean, std_target).sum(dim=-1)  # (N, B): fixed std
+        log_prob_std = gaussian_log_prob(actions, mean_target, std).sum(dim=-1)  # (N, B): fixed mean
+        ml_loss = -(weights * (log_prob_mean + log_prob_std)).sum(dim=0).mean()
+    else:
+        raise ValueError(f"likelihood must be 'decoupled' or 'full', got {likelihood!r}")
     kl_mean, kl_std = decoupled_kl(mean_target, std_target, mean, std)
     kls = torch.stack([kl_mean, kl_std])  # (2, A)
     alphas = torch.nn.functional.softplus(log_alphas)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -29,29 +30,61 @@ MIN_STD = 1e-4  # floor of the policy standard deviation (spec: 1e-3 or smaller)
 # softplus(raw + offset) + MIN_STD equals INIT_STD at raw = 0.
 _STD_OFFSET = math.log(math.expm1(INIT_STD - MIN_STD))
 ALL = slice(None)
-LAYER_NORM_EPS = 1e-5  # F.layer_norm's default
+REFERENCE_MIN_STD = 1e-3  # the authors' floor of the policy standard deviation
+
+
+@dataclass(frozen=True)
+class NetworkStyle:
+    """How a learner mode (deep.config.FIDELITIES) builds its networks.
+
+    ``init``: "torch" (``nn.Linear``'s uniform +-1/sqrt(fan_in) for weights and biases, the output
+    layer times its scale) or "variance-scaling" (Keras VarianceScaling(scale, mode="fan_out",
+    distribution="uniform"): weights uniform in +-sqrt(3 scale / fan_out), ``hidden_scale`` for the
+    hidden layers and the output scale for the last; biases zero). ``std_head``: "offset"
+    (std = softplus(raw + c) + MIN_STD) or "scaled" (std = max(softplus(raw) INIT_STD / log 2, 1e-3)).
+    """
+
+    layer_norm_eps: float
+    init: str
+    critic_output_scale: float
+    policy_output_scale: float
+    std_head: str
+    hidden_scale: float = 1.0
+
+
+STYLES = {
+    "paper": NetworkStyle(1e-5, "torch", 1.0, 1e-2, "offset"),  # F.layer_norm's default epsilon
+    # The authors' code: Keras LayerNormalization's epsilon, Acme's initialisation, final gain 1e-4.
+    "reference": NetworkStyle(1e-3, "variance-scaling", 1e-4, 1e-4, "scaled", hidden_scale=0.333),
+}
 
 
 class EnsembleLinear(nn.Module):
-    """Parameters of E independent affine maps in -> out (applied by ``mlp_forward``).
+    """Parameters of E independent affine maps in -> out (applied by ``mlp_forward``), initialised
+    per ``init`` (see ``NetworkStyle``) with ``scale``."""
 
-    Each member is initialised like ``nn.Linear`` (uniform in +-1/sqrt(in)), times ``scale``.
-    """
-
-    def __init__(self, members: int, in_features: int, out_features: int, scale: float = 1.0) -> None:
+    def __init__(self, members: int, in_features: int, out_features: int, scale: float = 1.0, init: str = "torch") -> None:
         super().__init__()
-        bound = scale / math.sqrt(in_features)
-        self.weight = nn.Parameter(torch.empty(members, in_features, out_features).uniform_(-bound, bound))
-        self.bias = nn.Parameter(torch.empty(members, 1, out_features).uniform_(-bound, bound))
+        if init == "torch":
+            bound = scale / math.sqrt(in_features)
+            self.weight = nn.Parameter(torch.empty(members, in_features, out_features).uniform_(-bound, bound))
+            self.bias = nn.Parameter(torch.empty(members, 1, out_features).uniform_(-bound, bound))
+        elif init == "variance-scaling":
+            bound = math.sqrt(3.0 * scale / out_features)
+            self.weight = nn.Parameter(torch.empty(members, in_features, out_features).uniform_(-bound, bound))
+            self.bias = nn.Parameter(torch.zeros(members, 1, out_features))
+        else:
+            raise ValueError(f"init must be 'torch' or 'variance-scaling', got {init!r}")
 
 
 class MlpParams(NamedTuple):
     """The tensors of an ensemble MLP: per layer (weight (E, in, out), bias (E, 1, out)), then the
-    first layer's LayerNorm scale and shift (E, 1, width)."""
+    first layer's LayerNorm scale and shift (E, 1, width), and its epsilon."""
 
     layers: tuple[tuple[torch.Tensor, torch.Tensor], ...]
     norm_weight: torch.Tensor
     norm_bias: torch.Tensor
+    norm_eps: float
 
 
 def mlp_forward(
@@ -88,7 +121,7 @@ def mlp_forward(
         split, shared = x.shape[-1], x.shape[-2]
         per_row = torch.matmul(rows.unflatten(-2, (-1, shared)), w0[..., split:, :].unsqueeze(-3))  # (.., R/R0, R0, H)
         h = (per_row + linear(b0, x, w0[..., :split, :]).unsqueeze(-3)).flatten(-3, -2)
-    h = F.layer_norm(h, (w0.shape[-1],), eps=LAYER_NORM_EPS)
+    h = F.layer_norm(h, (w0.shape[-1],), eps=params.norm_eps)
     h = tanh(torch.addcmul(params.norm_bias, h, params.norm_weight))
     for w, b in hidden:
         h = F.elu(linear(b, h, w))
@@ -114,23 +147,25 @@ def tanh(x: torch.Tensor) -> torch.Tensor:
 def cast(params: MlpParams, dtype: torch.dtype) -> MlpParams:
     """Every tensor of ``params`` in ``dtype`` (differentiable: gradients flow back in float32)."""
     to = lambda t: t.to(dtype)  # noqa: E731
-    return MlpParams(tuple((to(w), to(b)) for w, b in params.layers), to(params.norm_weight), to(params.norm_bias))
+    return MlpParams(tuple((to(w), to(b)) for w, b in params.layers), to(params.norm_weight), to(params.norm_bias),
+                     params.norm_eps)  # fmt: skip
 
 
 def single(params: MlpParams, member: int = 0) -> MlpParams:
     """Detached CPU copies of one member's tensors, without the member axis (for ``mlp_forward``)."""
     copy = lambda t: t[member].detach().cpu().clone()  # noqa: E731
     return MlpParams(tuple((copy(w), copy(b)) for w, b in params.layers), copy(params.norm_weight),
-                     copy(params.norm_bias))  # fmt: skip
+                     copy(params.norm_bias), params.norm_eps)  # fmt: skip
 
 
 class NumpyMlp(NamedTuple):
     """One member's tensors as float32 numpy arrays for ``numpy_forward``: per layer (weight (in, out),
-    bias (out,)), then the LayerNorm scale and shift (width,)."""
+    bias (out,)), then the LayerNorm scale and shift (width,) and its epsilon."""
 
     layers: tuple[tuple[np.ndarray, np.ndarray], ...]
     norm_weight: np.ndarray
     norm_bias: np.ndarray
+    norm_eps: float
 
 
 def to_numpy(params: MlpParams, member: int = 0) -> NumpyMlp:
@@ -138,7 +173,7 @@ def to_numpy(params: MlpParams, member: int = 0) -> NumpyMlp:
     copy = lambda t: np.ascontiguousarray(t[member].detach().cpu().numpy(), dtype=np.float32).copy()  # noqa: E731
     flat = lambda t: copy(t).reshape(-1)  # noqa: E731
     return NumpyMlp(tuple((copy(w), flat(b)) for w, b in params.layers), flat(params.norm_weight),
-                    flat(params.norm_bias))  # fmt: skip
+                    flat(params.norm_bias), params.norm_eps)  # fmt: skip
 
 
 def stack_numpy(members: Sequence[NumpyMlp]) -> NumpyMlp:
@@ -146,7 +181,8 @@ def stack_numpy(members: Sequence[NumpyMlp]) -> NumpyMlp:
     stack = lambda arrays: np.ascontiguousarray(np.stack(arrays))  # noqa: E731
     layers = tuple((stack([m.layers[i][0] for m in members]), stack([m.layers[i][1] for m in members]))
                    for i in range(len(members[0].layers)))  # fmt: skip
-    return NumpyMlp(layers, stack([m.norm_weight for m in members]), stack([m.norm_bias for m in members]))
+    return NumpyMlp(layers, stack([m.norm_weight for m in members]), stack([m.norm_bias for m in members]),
+                    members[0].norm_eps)  # fmt: skip
 
 
 def numpy_forward(params: NumpyMlp, x: np.ndarray) -> np.ndarray:
@@ -156,7 +192,7 @@ def numpy_forward(params: NumpyMlp, x: np.ndarray) -> np.ndarray:
     The actor's per-step forward: on a single row, torch's per-op dispatch (~5-15 us per op on this
     CPU) costs more than the arithmetic, numpy's ufuncs about a third of that; a stacked run's K
     policies take one batched call per step. Tested equal to ``mlp_forward``
-    (tests/test_deep_actor.py). LayerNorm as in ``F.layer_norm`` (biased variance, eps 1e-5);
+    (tests/test_deep_actor.py). LayerNorm as in ``F.layer_norm`` (biased variance, the network's epsilon);
     ELU(h) = max(h, 0) + expm1(min(h, 0)).
     """
     (w0, b0), *hidden, (w_out, b_out) = params.layers
@@ -164,7 +200,7 @@ def numpy_forward(params: NumpyMlp, x: np.ndarray) -> np.ndarray:
     h = linear(x, w0, b0)
     width = h.shape[-1]
     h -= h.sum(axis=-1, keepdims=True) / width
-    h *= params.norm_weight / np.sqrt((h * h).sum(axis=-1, keepdims=True) / width + np.float32(LAYER_NORM_EPS))
+    h *= params.norm_weight / np.sqrt((h * h).sum(axis=-1, keepdims=True) / width + np.float32(params.norm_eps))
     h = np.tanh(h + params.norm_bias)
     for w, b in hidden:
         h = linear(h, w, b)
@@ -179,18 +215,21 @@ class EnsembleMLP(nn.Module):
     """
 
     def __init__(
-        self, members: int, in_features: int, out_features: int, hidden: int, output_scale: float = 1.0
-    ) -> None:
+        self, members: int, in_features: int, out_features: int, hidden: int, output_scale: float = 1.0,
+        style: NetworkStyle = STYLES["paper"],
+    ) -> None:  # fmt: skip
         super().__init__()
         sizes = (in_features, hidden, hidden, hidden)
-        self.hidden = nn.ModuleList(EnsembleLinear(members, i, o) for i, o in zip(sizes[:-1], sizes[1:]))
+        self.hidden = nn.ModuleList(EnsembleLinear(members, i, o, style.hidden_scale, style.init)
+                                    for i, o in zip(sizes[:-1], sizes[1:]))  # fmt: skip
         self.norm_weight = nn.Parameter(torch.ones(members, 1, hidden))
         self.norm_bias = nn.Parameter(torch.zeros(members, 1, hidden))
-        self.output = EnsembleLinear(members, hidden, out_features, scale=output_scale)
+        self.output = EnsembleLinear(members, hidden, out_features, output_scale, style.init)
+        self.norm_eps = style.layer_norm_eps
 
     def params(self, members: slice = ALL) -> MlpParams:
         layers = tuple((layer.weight[members], layer.bias[members]) for layer in (*self.hidden, self.output))
-        return MlpParams(layers, self.norm_weight[members], self.norm_bias[members])
+        return MlpParams(layers, self.norm_weight[members], self.norm_bias[members], self.norm_eps)
 
     def forward(
         self, x: torch.Tensor, members: slice = ALL, dtype: torch.dtype | None = None, rows: torch.Tensor | None = None
@@ -198,26 +237,42 @@ class EnsembleMLP(nn.Module):
         return mlp_forward(self.params(members), x, dtype, rows)
 
 
-def gaussian_head(out: torch.Tensor, action_dim: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Policy network output (..., 2A) -> (mean, std = softplus(raw + offset) + MIN_STD), each (..., A)."""
+def gaussian_head(out: torch.Tensor, action_dim: int, std_head: str = "offset") -> tuple[torch.Tensor, torch.Tensor]:
+    """Policy network output (..., 2A) -> (mean, std), each (..., A); std per ``NetworkStyle.std_head``:
+    "offset": softplus(raw + offset) + MIN_STD; "scaled": max(softplus(raw) INIT_STD / log 2, 1e-3)
+    (the authors' log std = log softplus(raw) + log INIT_STD - log log 2, floored at log 1e-3).
+    Both equal INIT_STD at raw = 0."""
     mean, raw_std = out.split(action_dim, dim=-1)
+    if std_head == "scaled":
+        return mean, (F.softplus(raw_std) * (INIT_STD / math.log(2.0))).clamp_min(REFERENCE_MIN_STD)
     return mean, F.softplus(raw_std + _STD_OFFSET) + MIN_STD
 
 
-class GaussianPolicy(nn.Module):
-    """Diagonal Gaussian policy pi(a|s) = N(mean(s), diag(std(s)^2)); std = softplus(.) + MIN_STD.
+def numpy_std(raw_std: np.ndarray, std_head: str = "offset") -> np.ndarray:
+    """``gaussian_head``'s std in float32 numpy (the actor's per-step path; tests/test_deep_actor.py)."""
+    if std_head == "scaled":
+        scaled = np.logaddexp(np.float32(0.0), raw_std) * np.float32(INIT_STD / math.log(2.0))
+        return np.maximum(scaled, np.float32(REFERENCE_MIN_STD))
+    return np.logaddexp(np.float32(0.0), raw_std + np.float32(_STD_OFFSET)) + np.float32(MIN_STD)
 
-    The output layer starts small (scale 1e-2), so the initial policy has mean ~0 and std ~INIT_STD.
+
+class GaussianPolicy(nn.Module):
+    """Diagonal Gaussian policy pi(a|s) = N(mean(s), diag(std(s)^2)), std from ``gaussian_head``.
+
+    The output layer starts small (``style.policy_output_scale``), so the initial policy has mean ~0
+    and std ~INIT_STD. ``fidelity``: the learner mode whose ``NetworkStyle`` builds it.
     """
 
-    def __init__(self, obs_dim: int, action_dim: int, hidden: int) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, hidden: int, fidelity: str = "paper") -> None:
         super().__init__()
-        self.obs_dim, self.action_dim = obs_dim, action_dim
-        self.net = EnsembleMLP(1, obs_dim, 2 * action_dim, output_scale=1e-2, hidden=hidden)
+        self.obs_dim, self.action_dim, self.fidelity = obs_dim, action_dim, fidelity
+        style = STYLES[fidelity]
+        self.std_head = style.std_head
+        self.net = EnsembleMLP(1, obs_dim, 2 * action_dim, hidden, style.policy_output_scale, style)
 
     def forward(self, obs: torch.Tensor, dtype: torch.dtype | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """obs (R, obs_dim) normalised -> (mean, std), each (R, action_dim) in float32 (``dtype``: compute dtype)."""
-        return gaussian_head(self.net(obs, dtype=dtype)[0], self.action_dim)
+        return gaussian_head(self.net(obs, dtype=dtype)[0], self.action_dim, self.std_head)
 
 
 class Critics(nn.Module):
@@ -227,26 +282,31 @@ class Critics(nn.Module):
     (objective, twin), so a stride-2 slice selects twin 0 of every objective.
     """
 
-    def __init__(self, obs_dim: int, action_dim: int, objectives: int, hidden: int) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, objectives: int, hidden: int, fidelity: str = "paper") -> None:
         super().__init__()
         self.objectives = objectives
-        self.net = EnsembleMLP(2 * objectives, obs_dim + action_dim, 1, hidden=hidden)
+        style = STYLES[fidelity]
+        self.net = EnsembleMLP(2 * objectives, obs_dim + action_dim, 1, hidden, style.critic_output_scale, style)
 
-    def forward(self, obs: torch.Tensor, action: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
+    def forward(
+        self, obs: torch.Tensor, action: torch.Tensor, dtype: torch.dtype | None = None, scale: torch.Tensor | None = None
+    ) -> torch.Tensor:  # fmt: skip
         """obs (R0, obs_dim) normalised, action (R, action_dim) in [-1, 1] -> (objectives, 2, R) float32.
 
         Row r is Q(obs[r % R0], action[r]): R0 = R for one action per state, or R = N R0 for N actions
         per state (flattened action-major, (N, R0)), whose state part of the first layer is computed once.
+        ``scale`` (objectives,): Q = scale x network output (the authors' critics learn values in units
+        of the running return std; ``deep.update.value_scale``), else Q = the output.
         """
-        q = self.net(obs, dtype=dtype, rows=action)
-        return q.view(self.objectives, 2, -1)
+        q = self.net(obs, dtype=dtype, rows=action).view(self.objectives, 2, -1)
+        return q if scale is None else q * scale[:, None, None]
 
     def values(
         self, obs: torch.Tensor, action: torch.Tensor, twins: str, objective: int | None = None,
-        dtype: torch.dtype | None = None,
+        dtype: torch.dtype | None = None, scale: torch.Tensor | None = None,
     ) -> torch.Tensor:  # fmt: skip
         """One value per objective: (R0, obs_dim), (R, A) -> (objectives, R), or (R,) for one ``objective``
-        (rows as in ``forward``).
+        (rows and ``scale`` as in ``forward``; the scale is positive, so it commutes with the twins' min / max).
 
         ``twins="pessimistic"``: min over the reward twins, max over the cost twins (both twins of each
         objective are evaluated); ``"first"``: twin 0 of each objective only (half the work).
@@ -257,9 +317,10 @@ class Critics(nn.Module):
         stop = 2 * self.objectives if objective is None else first + 2
         members = slice(first, stop, 2 if twins == "first" else 1)
         q = self.net(obs, members, dtype, rows=action)[..., 0]  # (members, R)
-        if twins == "first":
-            return q if objective is None else q[0]
-        q = pessimistic(q.view(-1, 2, q.shape[-1]), tuple(range(self.objectives)) if objective is None else (objective,))
+        if twins != "first":
+            q = pessimistic(q.view(-1, 2, q.shape[-1]), tuple(range(self.objectives)) if objective is None else (objective,))
+        if scale is not None:
+            q = q * (scale[:, None] if objective is None else scale[objective])
         return q if objective is None else q[0]
 
 

@@ -31,9 +31,16 @@ class RunningMeanStd:
         self.var = m2 / total
         self.count = total
 
-    def std(self, floor: float) -> np.ndarray:
-        """sqrt(var), at least ``floor`` (constant features would otherwise divide by zero)."""
-        return np.maximum(np.sqrt(self.var), floor)
+    def std(self, floor: float, unbiased: bool = False) -> np.ndarray:
+        """sqrt(var), at least ``floor`` (constant features would otherwise divide by zero).
+
+        ``unbiased``: the sample variance (count - 1 in the denominator) as the authors' normaliser
+        keeps it, which reads std = 1 until it has seen two rows."""
+        if not unbiased:
+            return np.maximum(np.sqrt(self.var), floor)
+        if self.count < 2:
+            return np.ones_like(self.var)
+        return np.maximum(np.sqrt(self.var * self.count / (self.count - 1)), floor)
 
     def state_dict(self) -> dict:
         """Plain containers (float64 values as Python floats, exactly), loadable with weights_only=True."""

@@ -36,6 +36,11 @@ def perturbed_next_states(obs: torch.Tensor, next_obs: torch.Tensor, factors: to
     return torch.addcmul(next_obs, factors - 1.0, next_obs - obs)
 
 
+# (reward's rho+, cost's rho) of each risk weighting (deep.config.RISK_WEIGHTINGS).
+RISK_FUNCTIONS = {
+    "sorted": (ramu_ref.sample_risk_plus, ramu_ref.sample_risk),
+    "unsorted-2023": (ramu_ref.sample_risk_plus_unsorted_2023, ramu_ref.sample_risk_unsorted_2023),
+}
 REWARD, COST = 0, 1  # objective indices (of Critics, and of the targets' rows)
 
 
@@ -52,6 +57,7 @@ def risk_targets(
     next_values: torch.Tensor,
     weights: tuple[torch.Tensor, ...],
     gamma: float,
+    weighting: str = "sorted",
 ) -> torch.Tensor:
     """y_k = signal_k + gamma (1 - done) rho_k(next values over the n samples).
 
@@ -60,11 +66,13 @@ def risk_targets(
         not_done: (B,) 1 - done (the time limit is not terminal).
         next_values: (objectives, n, B) pessimistic target-critic values at the perturbed next states.
         weights: per objective the (n,) ``ramu_ref.sample_weights`` of its distortion, on the device.
+        weighting: "sorted" (the paper's estimator) or "unsorted-2023" (the authors' first published
+            pairing, ``ramu_ref.sample_risk_unsorted_2023``).
     Returns:
         (objectives, B) targets: rho+ (``sample_risk_plus``) for the reward, rho (``sample_risk``)
         for the cost.
     """
-    risk_fns = (ramu_ref.sample_risk_plus, ramu_ref.sample_risk)
+    risk_fns = RISK_FUNCTIONS[weighting]
     rho = torch.stack(
         [risk_fns[k](next_values[k], weights[k], axis=0) for k in range(next_values.shape[0])]
     )

@@ -222,9 +222,11 @@ class Run:
                 continue
             self.buffers[k].extend(block.rows)
             self.obs_stats[k].update(block.rows["obs"])
-            self.return_stats[k].update(block.returns)
-            learner.set_normalizers(self.obs_stats[k].mean, self.obs_stats[k].std(self.hp.obs_std_floor),
-                                    self.return_stats[k].std(self.hp.return_std_floor), member=k)  # fmt: skip
+            # Reference mode: the authors' statistics (rewards-to-go of whole episodes, sample variance).
+            hp = self.hp
+            self.return_stats[k].update(block.episode_returns if hp.reference else block.returns)
+            learner.set_normalizers(self.obs_stats[k].mean, self.obs_stats[k].std(hp.obs_std_floor, hp.reference),
+                                    self.return_stats[k].std(hp.return_std_floor, hp.reference), member=k)  # fmt: skip
         updates = 0 if initial else length
         start = time.perf_counter()
         for i in range(updates):

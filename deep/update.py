@@ -117,6 +117,13 @@ def normalize(obs: torch.Tensor, state: State) -> torch.Tensor:
     return (obs - state.obs_mean) / state.obs_std
 
 
+def value_scale(state: State, hp: Hyperparameters) -> torch.Tensor | None:
+    """What the critics' outputs are multiplied by to give Q (``Critics.forward``): the running return
+    std (2,) in reference mode, where the networks learn values in its units; None (the output is Q)
+    in paper mode."""
+    return state.return_std if hp.reference else None
+
+
 @torch.no_grad()
 def critic_targets(
     nets: Networks, state: State, batch: Batch, noise: Noise, hp: Hyperparameters
@@ -132,9 +139,12 @@ def critic_targets(
     mean_t, std_t = nets.target_policy(torch.cat([next_obs, normalize(batch.obs, state)]), dtype)
     next_action = (mean_t[: n * b] + std_t[: n * b] * noise.next_action).clamp(-1.0, 1.0)
     # Both twins of both objectives at the n*B next states, pessimistic side, then the risk measure.
-    next_values = nets.target_critics.values(next_obs, next_action, "pessimistic", dtype=dtype).view(OBJECTIVES, n, b)
+    next_values = nets.target_critics.values(
+        next_obs, next_action, "pessimistic", dtype=dtype, scale=value_scale(state, hp)
+    ).view(OBJECTIVES, n, b)
     targets = risk_targets(
-        torch.stack([batch.reward, batch.cost]), batch.not_done, next_values, state.risk_weights, hp.gamma
+        torch.stack([batch.reward, batch.cost]), batch.not_done, next_values, state.risk_weights, hp.gamma,
+        hp.risk_weighting,
     )
     mean_target, std_target = mean_t[n * b :], std_t[n * b :]
     return targets, mean_target + std_target * noise.action, mean_target, std_target
@@ -142,8 +152,9 @@ def critic_targets(
 
 @torch.no_grad()
 def estep_values(
-    target_critics: Critics, obs: torch.Tensor, actions: torch.Tensor, hp: Hyperparameters, objective: int | None = None
-) -> torch.Tensor:
+    target_critics: Critics, obs: torch.Tensor, actions: torch.Tensor, hp: Hyperparameters, objective: int | None = None,
+    scale: torch.Tensor | None = None,
+) -> torch.Tensor:  # fmt: skip
     """Target-critic values of the N sampled actions per replay state, for the E-step and CRPO's estimate.
 
     ``hp.estep_critic``: "pessimistic" (the reference code: min over the reward twins, max over the
@@ -152,22 +163,47 @@ def estep_values(
 
     Args:
         obs: (B, D) normalised replay states; actions: (N, B, A) unclipped target-policy samples
-        (clipped to [-1, 1] here, as the environment would).
+        (clipped to [-1, 1] here, as the environment would). scale: ``value_scale``.
     Returns:
         (objectives, N, B), or (N, B) for one ``objective``.
     """
     n_act, b = actions.shape[:2]
     q = target_critics.values(
-        obs, actions.clamp(-1.0, 1.0).reshape(n_act * b, -1), hp.estep_critic, objective, compute_dtype(hp)
+        obs, actions.clamp(-1.0, 1.0).reshape(n_act * b, -1), hp.estep_critic, objective, compute_dtype(hp), scale
     )
     return q.view(*q.shape[:-1], n_act, b)
+
+
+def e_step_values(q_objective: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """The E-step's two objectives: (N, B) values to maximise and (N, B, A) unclipped actions -> (2, N, B),
+    the values and multi-objective MPO's action penalty."""
+    return torch.stack([q_objective, mpo.action_penalty(actions)])
+
+
+def improvement_losses(
+    e_step_q: torch.Tensor, log_temperatures: torch.Tensor, actions: torch.Tensor, mean_target: torch.Tensor,
+    std_target: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, state: State, hp: Hyperparameters,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:  # fmt: skip
+    """MPO's E-step weights at given temperatures (both objectives' weight sets averaged) and its M-step
+    losses (the full likelihood in reference mode, the decoupled one in paper mode).
+
+    Returns:
+        (policy_loss (), dual_loss (), weights KL (2,), M-step diagnostics).
+    """
+    weights, weights_kl = mpo.weights_and_kl(e_step_q, log_temperatures)
+    policy_loss, dual_loss, diag = mpo.m_step_losses(
+        actions, weights.mean(dim=0), mean_target, std_target, mean, std, state.log_alphas, state.kl_bounds,
+        likelihood="full" if hp.reference else "decoupled",
+    )  # fmt: skip
+    return policy_loss, dual_loss, weights_kl, diag
 
 
 def mpo_improvement(
     q_objective: torch.Tensor, actions: torch.Tensor, mean_target: torch.Tensor, std_target: torch.Tensor,
     mean: torch.Tensor, std: torch.Tensor, state: State, hp: Hyperparameters,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:  # fmt: skip
-    """MPO's policy improvement for one objective to maximise (the agent's and the adversary's).
+    """MPO's policy improvement for one objective to maximise (the agent's and the adversary's), with
+    the temperatures solved in the graph (paper mode).
 
     E-step: the objective and the action penalty, temperatures solved jointly (warm start
     ``state.log_temperatures``), weight sets averaged; M-step with the duals ``state.log_alphas``.
@@ -179,21 +215,47 @@ def mpo_improvement(
     Returns:
         (policy_loss (), dual_loss (), solved log temperatures (2,), weights KL (2,), M-step diagnostics).
     """
-    e_step_q = torch.stack([q_objective, mpo.action_penalty(actions)])  # (2, N, B)
+    e_step_q = e_step_values(q_objective, actions)
     log_temperatures = mpo.solve_temperature(
         e_step_q, state.eps_temperatures, state.log_temperatures, hp.temperature_iterations
     )
-    weights, weights_kl = mpo.weights_and_kl(e_step_q, log_temperatures)
-    policy_loss, dual_loss, diag = mpo.m_step_losses(
-        actions, weights.mean(dim=0), mean_target, std_target, mean, std, state.log_alphas, state.kl_bounds
+    policy_loss, dual_loss, weights_kl, diag = improvement_losses(
+        e_step_q, log_temperatures, actions, mean_target, std_target, mean, std, state, hp
     )
     return policy_loss, dual_loss, log_temperatures, weights_kl, diag
+
+
+def critic_loss(
+    nets: Networks, state: State, obs: torch.Tensor, batch: Batch, targets: torch.Tensor, hp: Hyperparameters
+) -> torch.Tensor:
+    """The critics' squared error scaled by the running std of discounted returns (a reference-code
+    fact): 0.5 mean_b ((Q - y) / std)^2 per twin, averaged over the twins (paper mode) or summed
+    (reference mode), summed over the objectives. obs (B, D) normalised; targets (2, B)."""
+    q_online = nets.critics(obs, batch.action, compute_dtype(hp), value_scale(state, hp))  # (2, 2, B)
+    scaled_error = (q_online - targets[:, None]) / state.return_std[:, None, None]
+    if hp.reference:
+        return 0.5 * scaled_error.square().mean(dim=2).sum()
+    return 0.5 * scaled_error.square().mean(dim=(1, 2)).sum()
+
+
+def metric_vector(
+    critic_loss: torch.Tensor, policy_loss: torch.Tensor, log_temperatures: torch.Tensor, weights_kl: torch.Tensor,
+    diag: dict[str, torch.Tensor], q_reward: torch.Tensor, estimate: torch.Tensor, cost_branch: torch.Tensor,
+) -> torch.Tensor:  # fmt: skip
+    """One update's metrics, (len(METRICS),) in METRICS order."""
+    temperatures = log_temperatures.exp()
+    return torch.stack([
+        critic_loss.detach(), policy_loss.detach(), temperatures[0], temperatures[1], weights_kl[0],
+        diag["kl_mean"].sum(), diag["kl_std"].sum(), diag["alphas"][0].detach().mean(),
+        diag["alphas"][1].detach().mean(), q_reward.mean(), estimate, cost_branch.to(estimate.dtype),
+    ])  # fmt: skip
 
 
 def losses(
     nets: Networks, state: State, batch: Batch, noise: Noise, spec: TargetSpec, hp: Hyperparameters
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """One update's total loss (critic + policy + duals; disjoint parameters, so one backward).
+    """One update's total loss in paper mode (critic + policy + duals from one pass; disjoint
+    parameters, so one backward).
 
     Returns:
         (loss (), solved log temperatures (2,), metrics (len(METRICS),) in METRICS order).
@@ -201,11 +263,7 @@ def losses(
     obs, dtype = normalize(batch.obs, state), compute_dtype(hp)
     targets, actions, mean_target, std_target = critic_targets(nets, state, batch, noise, hp)
     q_actions = estep_values(nets.target_critics, obs, actions, hp)  # (2, N, B)
-
-    # Critics: squared error scaled by the running std of discounted returns (reference-code fact).
-    q_online = nets.critics(obs, batch.action, dtype)  # (2, 2, B)
-    scaled_error = (q_online - targets[:, None]) / state.return_std[:, None, None]
-    critic_loss = 0.5 * scaled_error.square().mean(dim=(1, 2)).sum()
+    loss_critic = critic_loss(nets, state, obs, batch, targets, hp)
 
     # E-step: CRPO picks the objective; the action penalty is a second objective; weights averaged.
     q_objective, cost_branch, estimate = crpo.select_objective(
@@ -215,10 +273,56 @@ def losses(
     policy_loss, dual_loss, log_temperatures, weights_kl, diag = mpo_improvement(
         q_objective, actions, mean_target, std_target, mean, std, state, hp
     )
-    temperatures = log_temperatures.exp()
-    metrics = torch.stack([
-        critic_loss.detach(), policy_loss.detach(), temperatures[0], temperatures[1], weights_kl[0],
-        diag["kl_mean"].sum(), diag["kl_std"].sum(), diag["alphas"][0].detach().mean(),
-        diag["alphas"][1].detach().mean(), q_actions[0].mean(), estimate, cost_branch.to(estimate.dtype),
-    ])  # fmt: skip
-    return critic_loss + policy_loss + dual_loss, log_temperatures, metrics
+    metrics = metric_vector(loss_critic, policy_loss, log_temperatures, weights_kl, diag, q_actions[0], estimate,
+                            cost_branch)  # fmt: skip
+    return loss_critic + policy_loss + dual_loss, log_temperatures, metrics
+
+
+# Reference mode (the authors' order): the critics take their step and their targets theirs before
+# the actor's E-step reads the target critics (deep/learner.py runs the three phases).
+
+
+def critic_phase(
+    nets: Networks, state: State, batch: Batch, noise: Noise, spec: TargetSpec, hp: Hyperparameters
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The critics' loss, and the target policy's E-step samples (from the same target-policy pass).
+
+    Returns:
+        (critic loss (), actions (N, B, A) unclipped, mean_target, std_target (B, A)).
+    """
+    obs = normalize(batch.obs, state)
+    targets, actions, mean_target, std_target = critic_targets(nets, state, batch, noise, hp)
+    return critic_loss(nets, state, obs, batch, targets, hp), actions, mean_target, std_target
+
+
+@torch.no_grad()
+def estep_phase(
+    nets: Networks, state: State, batch: Batch, actions: torch.Tensor, spec: TargetSpec, hp: Hyperparameters
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """CRPO's choice and the E-step's two objectives from the (stepped) target critics.
+
+    Returns:
+        (e_step_q (2, N, B), constraint estimate (), cost_branch () bool, q_reward (N, B)).
+    """
+    q_actions = estep_values(nets.target_critics, normalize(batch.obs, state), actions, hp,
+                             scale=value_scale(state, hp))  # fmt: skip
+    q_objective, cost_branch, estimate = crpo.select_objective(
+        q_actions[0], q_actions[1], spec.budget, spec.constrained
+    )
+    return e_step_values(q_objective, actions), estimate, cost_branch, q_actions[0]
+
+
+def policy_phase(
+    nets: Networks, state: State, batch: Batch, actions: torch.Tensor, mean_target: torch.Tensor,
+    std_target: torch.Tensor, e_step_q: torch.Tensor, log_temperatures: torch.Tensor, hp: Hyperparameters,
+) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:  # fmt: skip
+    """The policy's and the duals' losses at the temperatures solved on the host (``mpo.slsqp_temperature``).
+
+    Returns:
+        (policy loss + dual loss (), weights KL (2,), M-step diagnostics with the policy loss).
+    """
+    mean, std = nets.policy(normalize(batch.obs, state), compute_dtype(hp))
+    policy_loss, dual_loss, weights_kl, diag = improvement_losses(
+        e_step_q, log_temperatures, actions, mean_target, std_target, mean, std, state, hp
+    )
+    return policy_loss + dual_loss, weights_kl, {**diag, "policy_loss": policy_loss.detach()}

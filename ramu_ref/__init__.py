@@ -11,7 +11,13 @@ from .distortions import (
     wang,
 )
 from .risk import envelope_maximizer, in_envelope, risk, risk_plus
-from .sample import sample_risk, sample_risk_plus, sample_weights
+from .sample import (
+    sample_risk,
+    sample_risk_plus,
+    sample_risk_plus_unsorted_2023,
+    sample_risk_unsorted_2023,
+    sample_weights,
+)
 
 __all__ = [
     "Distortion",
@@ -27,6 +33,8 @@ __all__ = [
     "risk_plus",
     "sample_risk",
     "sample_risk_plus",
+    "sample_risk_plus_unsorted_2023",
+    "sample_risk_unsorted_2023",
     "sample_weights",
     "wang",
 ]

@@ -104,11 +104,12 @@ def test_adv_run_stores_executed_actions_and_logs_the_fraction(tmp_path):
 class LinearCostCritics(Critics):
     """Critics whose target cost is Q_c(s, a) = 5 a_0 (and reward Q_r = -5 a_0): high cost at a = +1."""
 
-    def forward(self, obs, action, dtype=None):
+    def forward(self, obs, action, dtype=None, scale=None):
         q = torch.stack([-5.0 * action[..., 0], 5.0 * action[..., 0]])
         return q[:, None].expand(2, 2, -1)
 
-    def values(self, obs, action, twins, objective=None, dtype=None):
+    def values(self, obs, action, twins, objective=None, dtype=None, scale=None):  # the paper mode: no scale
+        assert scale is None
         q = torch.stack([-5.0 * action[..., 0], 5.0 * action[..., 0]])
         return q if objective is None else q[objective]
 

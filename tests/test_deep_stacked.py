@@ -36,6 +36,7 @@ from test_deep_helpers import ACTION_DIM, CONVERGED_SOLVE, OBS_DIM, small_hp
 from test_deep_train import ContextualBandit, Killed, rows_without_machine_columns
 
 from deep.cli import main, seed_list
+from deep.config import REFERENCE
 from deep.learner import Learner
 from deep.replay import ReplayBuffer
 from deep.study import RunSpec, parse_study
@@ -73,14 +74,16 @@ def tolerance_used(got: dict[str, torch.Tensor], expected: dict[str, torch.Tenso
     return out
 
 
-@pytest.mark.parametrize("algo", ["ramu", "safe"])
-def test_stacked_member_k_is_the_single_learner_with_seed_k(algo):
+@pytest.mark.parametrize("algo, fidelity", [("ramu", "paper"), ("safe", "paper"), ("ramu", "reference")])
+def test_stacked_member_k_is_the_single_learner_with_seed_k(algo, fidelity):
     """Along 300 updates of a K = 3 stack, every 25th update of member k is the single learner's
     update from the same state (member k's checkpoint): the same random streams, the same parameters
     and metrics up to float32 reassociation (module docstring). With the same initialisation, exactly,
     that is the single run with seed k, update by update. A single learner fed the next member's batch
     instead must fall outside the tolerance."""
     hp, seeds, updates, every = small_hp(temperature_iterations=CONVERGED_SOLVE), (4, 0, 7), 300, 25
+    if fidelity == "reference":  # the authors' learner: its host temperature solve sees each member alone
+        hp, updates = dataclasses.replace(hp, **REFERENCE), 100
     buffers = [filled_buffer(s) for s in seeds]
     stacked = Learner(OBS_DIM, ACTION_DIM, target_spec(algo), hp, "cpu", seeds)
     singles = [Learner(OBS_DIM, ACTION_DIM, target_spec(algo), hp, "cpu", s) for s in seeds]

@@ -96,16 +96,20 @@ def rows_without_machine_columns(path):
 
 
 @pytest.mark.parametrize(
-    "compile, precision",
-    [(False, "fp32"), (False, "bf16"), pytest.param(True, "fp32", marks=pytest.mark.slow),
-     pytest.param(True, "bf16", marks=pytest.mark.slow)],
+    "compile, precision, fidelity",
+    [(False, "fp32", "paper"), (False, "bf16", "paper"), (False, "fp32", "reference"),
+     pytest.param(True, "fp32", "paper", marks=pytest.mark.slow),
+     pytest.param(True, "bf16", "paper", marks=pytest.mark.slow),
+     pytest.param(True, "fp32", "reference", marks=pytest.mark.slow)],
 )  # fmt: skip
-def test_resume_after_kill_matches_uninterrupted_run(tmp_path, compile, precision):
-    """Also with --compile (slow: compiles the update) and in bf16: each setting is as deterministic
-    across a checkpoint as the eager float32 update."""
+def test_resume_after_kill_matches_uninterrupted_run(tmp_path, compile, precision, fidelity):
+    """Also with --compile (slow: compiles the update), in bf16 and in the reference learner (its
+    host temperature solve, Keras Adam and episode statistics included): each setting is as
+    deterministic across a checkpoint as the eager float32 update."""
     config = RunConfig("cartpole_swingup", algo="ramu", steps=350, initial_steps=100, block=50,
                        checkpoint_every=100, seed=3, episode_steps=50, hidden=32, batch_size=32,
-                       action_samples=8, threads=2, compile=compile, precision=precision)  # fmt: skip
+                       action_samples=8, threads=2, compile=compile, precision=precision,
+                       fidelity=fidelity)  # fmt: skip
     full = train(config, tmp_path / "full", progress=False)
 
     def kill(step):
@@ -227,10 +231,11 @@ def test_resume_refuses_every_flag_that_would_change_the_run(tmp_path, capsys):
     before = sorted(p.name for p in run.iterdir())
     with pytest.raises(SystemExit) as exit_info:
         main(["train", "--resume", str(run), "--tau", "0.02", "--hidden", "64", "--learning-rate", "3e-4",
-              "--batch-size", "32", "--threads", "1"])  # fmt: skip
+              "--batch-size", "32", "--fidelity", "reference", "--risk-weighting", "unsorted-2023", "--threads", "1"])  # fmt: skip
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
-    assert all(flag in err for flag in ("--tau", "--hidden", "--learning-rate", "--batch-size")), err
+    assert all(flag in err for flag in ("--tau", "--hidden", "--learning-rate", "--batch-size", "--fidelity",
+                                        "--risk-weighting")), err  # fmt: skip
     assert "--threads" not in err and "Traceback" not in err
     assert sorted(p.name for p in run.iterdir()) == before
 
@@ -307,7 +312,9 @@ def test_compiled_update_equals_the_eager_update(estep_critic):
      (["--precision", "bf16"], "precision", "bf16", "fp32"),
      (["--estep-critic", "first"], "estep_critic", "first", "pessimistic"),
      (["--learning-rate", "3e-4"], "learning_rate", 3e-4, 1e-4), (["--tau", "0.02"], "tau", 0.02, 5e-3),
-     (["--init-log-alpha-std", "1"], "init_log_alpha_std", 1.0, 1000.0)],
+     (["--init-log-alpha-std", "1"], "init_log_alpha_std", 1.0, 1000.0),
+     (["--fidelity", "reference"], "fidelity", "reference", "paper"),
+     (["--risk-weighting", "unsorted-2023"], "risk_weighting", "unsorted-2023", "sorted")],
 )  # fmt: skip
 def test_train_flags_reach_the_config(tmp_path, monkeypatch, flags, field, value, default):
     seen = {}
@@ -342,7 +349,8 @@ def test_tau_and_initial_covariance_multiplier_reach_the_learner():
     hp = RunConfig("cartpole_swingup", algo="mpo", hidden=16, tau=0.25, init_log_alpha_std=2.0).hyperparameters()
     learner = Learner(3, 1, target_spec("mpo"), hp, "cpu", seeds=0)
     assert torch.equal(learner.log_alphas[0, 1].detach(), torch.full((1,), 2.0))
-    targets, online = learner.polyak_pairs
+    targets = learner.polyak_critics[0] + learner.polyak_policy[0]
+    online = learner.polyak_critics[1] + learner.polyak_policy[1]
     before = [t.detach().clone() for t in targets]
     gen = torch.Generator().manual_seed(0)
     b = hp.batch_size

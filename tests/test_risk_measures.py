@@ -214,3 +214,110 @@ def test_user_distortion_concavity_detection():
     assert rr.distortion(lambda u: np.sqrt(u), "sqrt").is_concave
     assert rr.distortion(lambda u: np.minimum(2 * u, 1.0), "cvar-like").is_concave
     assert not rr.distortion(lambda u: 3 * u**2 - 2 * u**3, "smoothstep").is_concave
+
+
+# The authors' first published pairing (ramu_ref.sample_risk_unsorted_2023): what it is and is not.
+
+
+def authors_2023_cost_value(c: np.ndarray, g) -> float:
+    """The 2023 code's formula written out: negated costs v = -c, quantile probabilities
+    p_j = g(j / n) - g((j - 1) / n), value sum_j v_j p[argsort(v)_j]; the cost-side estimate is its
+    negation. Loops, not the library's arrays."""
+    n = len(c)
+    p = [float(g.g(j / n)) - float(g.g((j - 1) / n)) for j in range(1, n + 1)]
+    v = [-x for x in c]
+    order = sorted(range(n), key=lambda i: (v[i], i))  # a stable argsort
+    return -sum(v[j] * p[order[j]] for j in range(n))
+
+
+# Distinct and 0.01 apart, so that no translation or scaling below makes ties by rounding (a tie can
+# reorder the 2023 pairing; with exact arithmetic a translation keeps the order).
+distinct_samples = st.lists(st.integers(-1000, 1000), min_size=1, max_size=7, unique=True).map(lambda v: np.array(v) / 100)
+
+
+@given(distinct_samples, concave_distortions)
+def test_unsorted_2023_is_the_authors_formula(z, g):
+    w = rr.sample_weights(g, len(z))
+    assert rr.sample_risk_unsorted_2023(z, w) == pytest.approx(authors_2023_cost_value(z, g), abs=1e-9)
+    # Rewards: the authors' robust attitude used the values as they are.
+    n, order = len(z), np.argsort(z, kind="stable")
+    p = [float(g.g(j / n)) - float(g.g((j - 1) / n)) for j in range(1, n + 1)]
+    assert rr.sample_risk_plus_unsorted_2023(z, w) == pytest.approx(sum(z[j] * p[order[j]] for j in range(n)), abs=1e-9)
+
+
+@given(distinct_samples, concave_distortions)
+def test_unsorted_2023_equals_the_estimator_where_the_order_is_an_involution(z, g):
+    """Sorted samples (either way), n <= 2, or any sorting permutation that only swaps pairs: the order
+    is its own inverse, so the order and the ranks coincide."""
+    w = rr.sample_weights(g, len(z))
+    order = np.argsort(-z, kind="stable")
+    if np.array_equal(order[order], np.arange(len(z))):
+        assert rr.sample_risk_unsorted_2023(z, w) == pytest.approx(rr.sample_risk(z, w), abs=1e-9)
+    for ordered in (np.sort(z), np.sort(z)[::-1]):
+        assert rr.sample_risk_unsorted_2023(ordered, w) == pytest.approx(rr.sample_risk(z, w), abs=1e-9)
+    pair = z[:2]
+    w2 = rr.sample_weights(g, len(pair))
+    assert rr.sample_risk_unsorted_2023(pair, w2) == pytest.approx(rr.sample_risk(pair, w2), abs=1e-9)
+
+
+@given(distinct_samples, concave_distortions, st.floats(-20, 20), st.floats(0.01, 10))
+def test_unsorted_2023_is_translation_equivariant_and_positively_homogeneous(z, g, a, t):
+    w = rr.sample_weights(g, len(z))
+    base = rr.sample_risk_unsorted_2023(z, w)
+    assert rr.sample_risk_unsorted_2023(z + a, w) == pytest.approx(base + a, abs=1e-8)
+    assert rr.sample_risk_unsorted_2023(t * z, w) == pytest.approx(t * base, abs=1e-8)
+
+
+def test_unsorted_2023_is_not_law_invariant():
+    """Hypothesis finds samples and a reordering of them (the same empirical distribution) whose 2023
+    values differ by more than rounding; the sorted estimator gives both the same value."""
+    from hypothesis import find
+
+    w = rr.sample_weights(rr.wang(0.75), 3)
+    z, perm = find(st.tuples(st.lists(st.integers(-5, 5), min_size=3, max_size=3, unique=True),
+                             st.permutations(range(3))),
+                   lambda zp: abs(rr.sample_risk_unsorted_2023(np.array(zp[0], float), w)
+                                  - rr.sample_risk_unsorted_2023(np.array(zp[0], float)[list(zp[1])], w)) > 1e-6)  # fmt: skip
+    z = np.array(z, float)
+    assert rr.sample_risk(z, w) == pytest.approx(rr.sample_risk(z[list(perm)], w), abs=1e-12)
+
+
+def test_unsorted_2023_is_not_monotone():
+    """Hypothesis finds z <= z' elementwise with rho_2023(z) > rho_2023(z'): raising one cost lowers the
+    estimate (axiom A1 fails), where the sorted estimator is monotone."""
+    from hypothesis import find
+
+    w = rr.sample_weights(rr.wang(0.75), 5)
+    z, bump = find(st.tuples(st.lists(st.integers(-5, 5), min_size=5, max_size=5, unique=True),
+                             st.lists(st.integers(0, 3), min_size=5, max_size=5)),
+                   lambda zb: rr.sample_risk_unsorted_2023(np.array(zb[0], float), w)
+                   > rr.sample_risk_unsorted_2023(np.array(zb[0], float) + np.array(zb[1], float), w) + 1e-6)  # fmt: skip
+    z, raised = np.array(z, float), np.array(z, float) + np.array(bump, float)
+    assert np.all(raised >= z)
+    assert rr.sample_risk(raised, w) >= rr.sample_risk(z, w) - 1e-12
+
+
+@given(st.lists(st.integers(-1000, 1000), min_size=5, max_size=5, unique=True).map(lambda v: np.array(v) / 100))
+def test_unsorted_2023_averaged_over_orderings_lies_between_the_mean_and_the_estimator(z):
+    """Over all 120 orderings of five distinct costs, the mean of the authors' 2023 value (the loop
+    formula) lies between the sample mean and the sorted Wang 0.75 estimate; the weight of the largest
+    cost averages 0.266, against 0.464 sorted."""
+    import itertools
+
+    g = rr.wang(0.75)
+    values = [authors_2023_cost_value(z[list(p)], g) for p in itertools.permutations(range(5))]
+    average, sorted_value = float(np.mean(values)), rr.sample_risk(z, rr.sample_weights(g, 5))
+    assert z.mean() - 1e-9 <= average <= sorted_value + 1e-9
+    top = np.zeros(5)
+    top[np.argmax(z)] = 1.0  # the largest cost's average weight: the average value's slope along it
+    slope = np.mean([authors_2023_cost_value((z + 1e-3 * top)[list(p)], g) for p in itertools.permutations(range(5))])
+    assert (slope - average) / 1e-3 == pytest.approx(0.266, abs=1e-3)
+
+
+def test_unsorted_2023_torch_matches_numpy_under_vmap():
+    rng = np.random.default_rng(0)
+    z = rng.normal(size=(3, 5, 4))
+    w = rr.sample_weights(rr.wang(0.75), 5)
+    expected = rr.sample_risk_unsorted_2023(z, w, axis=1)
+    got = torch.func.vmap(lambda s: rr.sample_risk_unsorted_2023(s, torch.tensor(w), axis=0))(torch.tensor(z))
+    np.testing.assert_allclose(got.numpy(), expected, rtol=1e-12)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from importlib import resources
@@ -12,7 +13,7 @@ from deep import envs
 from deep.config import ALGOS
 from deep.study import load_study, parse_study, run_id, select, shipped_studies, tomllib
 
-SHIPPED = ("paper", "safety-coeff", "eps", "smoke", "robustness", "narrow")
+SHIPPED = ("paper", "safety-coeff", "eps", "smoke", "robustness", "narrow", "fidelity")
 PAPER_TASKS = {"cartpole_swingup", "walker_walk", "walker_run", "quadruped_walk", "quadruped_run"}
 
 
@@ -86,6 +87,9 @@ def test_shipped_studies_match_the_issue():
                                                                           robust.evaluate)  # fmt: skip
     assert narrow.seeds == (0,) and narrow.train == {**robust.train, "hidden": 64} and not narrow.axes
     assert narrow.keep_checkpoints and narrow.resources == robust.resources
+    fidelity = load_study("fidelity")  # the narrow study in the reference learner
+    assert dataclasses.replace(fidelity, name=narrow.name, description=narrow.description, axes={}) == narrow
+    assert fidelity.axes == {"fidelity": ("reference",)}
 
 
 def test_run_ids_are_readable_and_stable():
