@@ -35,7 +35,7 @@ BAND_SDS = 5
 
 COMMITTED = ("learning", "mpo-lr", "mpo-tau", "mpo-std", "robustness")  # docs/results/<study>/, each from `ramu sweep <study>`
 # Sweeps still running, whose state is committed between sittings in study-state/<study>/ (docs/developing.md, "Long runs").
-IN_PROGRESS = ("narrow",)
+IN_PROGRESS = ("narrow", "fidelity")
 STATE = RESULTS.parents[1] / "study-state"
 LONG_RUNS = RESULTS / "mpo-100k"  # single `ramu train` runs, one folder per seed (docs/results.md, "100k steps")
 

@@ -13,7 +13,7 @@ from deep import envs
 from deep.config import ALGOS
 from deep.study import load_study, parse_study, run_id, select, shipped_studies, tomllib
 
-SHIPPED = ("paper", "safety-coeff", "eps", "smoke", "robustness", "narrow", "fidelity")
+SHIPPED = ("paper", "safety-coeff", "eps", "smoke", "robustness", "narrow", "fidelity", "width128")
 PAPER_TASKS = {"cartpole_swingup", "walker_walk", "walker_run", "quadruped_walk", "quadruped_run"}
 
 
@@ -90,6 +90,10 @@ def test_shipped_studies_match_the_issue():
     fidelity = load_study("fidelity")  # the narrow study in the reference learner
     assert dataclasses.replace(fidelity, name=narrow.name, description=narrow.description, axes={}) == narrow
     assert fidelity.axes == {"fidelity": ("reference",)}
+    wide = load_study("width128")  # the narrow study's Safe RL run at width 128
+    assert dataclasses.replace(wide, name=narrow.name, description=narrow.description, algos=narrow.algos,
+                               train={**wide.train, "hidden": 64}) == narrow  # fmt: skip
+    assert wide.algos == ("safe",) and wide.train["hidden"] == 128
 
 
 def test_run_ids_are_readable_and_stable():
