@@ -33,9 +33,9 @@ SLICE = "cartpole_swingup__mpo__seed0"  # the regression slice: the cheapest alg
 BAND_SDS = 5
 
 
-COMMITTED = ("learning", "mpo-lr", "mpo-tau", "mpo-std", "robustness")  # docs/results/<study>/, each from `ramu sweep <study>`
+COMMITTED = ("learning", "mpo-lr", "mpo-tau", "mpo-std", "robustness", "narrow")  # docs/results/<study>/, each from `ramu sweep <study>`
 # Sweeps still running, whose state is committed between sittings in study-state/<study>/ (docs/developing.md, "Long runs").
-IN_PROGRESS = ("narrow", "fidelity")
+IN_PROGRESS = ("fidelity", "width128")
 STATE = RESULTS.parents[1] / "study-state"
 LONG_RUNS = RESULTS / "mpo-100k"  # single `ramu train` runs, one folder per seed (docs/results.md, "100k steps")
 
@@ -110,13 +110,14 @@ def test_committed_runs_trained_their_recorded_length_and_were_evaluated_complet
     assert all(len(steps) == 1 for steps in lengths.values()), dict(lengths)
 
 
-def test_committed_crpo_estimates_split_each_robustness_run_by_its_episodes():
-    """docs/results/robustness/crpo_estimate/<run>.csv (``ramu crpo-estimate`` on each final checkpoint)
+@pytest.mark.parametrize("name", [n for n in COMMITTED if (RESULTS / n / "crpo_estimate").is_dir()])
+def test_committed_crpo_estimates_split_each_run_by_its_episodes(name):
+    """docs/results/<study>/crpo_estimate/<run>.csv (``ramu crpo-estimate`` on each final checkpoint)
     covers every step the run stored, in contiguous spans, and belongs to that run: the shares of the
     estimate sum to one, and each span's violation share is the run's own per-episode costs
     (episodes.csv, a 0/1 cost per step) over that span. The estimates themselves need the checkpoint,
     which is not committed; tests/test_diagnose.py checks how they are computed."""
-    results = RESULTS / "robustness"
+    results = RESULTS / name
     runs = sorted(d.name for d in (results / "runs").iterdir())
     assert sorted(p.stem for p in (results / "crpo_estimate").glob("*.csv")) == runs
     for run in runs:
