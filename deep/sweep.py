@@ -278,6 +278,8 @@ def execute_group(specs: Sequence[RunSpec], run_dirs: Sequence[Path | str], runn
     todo: list[tuple[RunSpec, Path]] = []
     for spec, run_dir in zip(specs, run_dirs):
         if is_finished(run_dir, spec):
+            if not keep_checkpoint:  # a close-out killed after done.json, before the checkpoint went
+                (run_dir / "checkpoint.pt").unlink(missing_ok=True)
             outcomes[spec.run_id] = Outcome(spec.run_id, "skipped")
             continue
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -306,13 +308,15 @@ def execute_group(specs: Sequence[RunSpec], run_dirs: Sequence[Path | str], runn
             if spec.run_id in errors:
                 outcomes[spec.run_id] = record_failure(run_dir, spec, errors[spec.run_id])
                 continue
-            if not keep_checkpoint:  # full state incl. replay buffer (~GB at 1e6 steps); policy.pt stays
-                (run_dir / "checkpoint.pt").unlink(missing_ok=True)
             marker = {"spec": spec.identity(), "seconds": seconds, "finished": time.time(),
                       "evaluation": f"{EVAL_DIR}/evaluation.csv", "stacked_with": [s.run_id for s in group],
                       "torch_threads": run_threads,
                       "placement": dataclasses.asdict(placement) if placement else None}  # fmt: skip
+            # done.json first: a kill between the two leaves a finished run with a spare checkpoint (removed
+            # by the next sweep), never an unfinished run without one (which would retrain from scratch).
             atomic_text(json.dumps(marker, indent=2) + "\n", run_dir / DONE_FILE)
+            if not keep_checkpoint:  # full state incl. replay buffer (~GB at 1e6 steps); policy.pt stays
+                (run_dir / "checkpoint.pt").unlink(missing_ok=True)
             outcomes[spec.run_id] = Outcome(spec.run_id, "done", seconds)
     return [outcomes[spec.run_id] for spec in specs]
 

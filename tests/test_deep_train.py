@@ -253,6 +253,21 @@ def test_resume_honours_process_flags_and_steps(tmp_path):
     assert config == dataclasses.replace(original, threads=1, steps=4000, tensorboard=True)
 
 
+def test_resume_refuses_steps_below_the_runs_length(tmp_path, monkeypatch):
+    """A 2,000-step run killed after its step-1,000 checkpoint: --steps 1100 would end it shorter than
+    it was started to be (and unlike the uninterrupted run), so it is refused; its own length is not."""
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps(RunConfig("cartpole_swingup", algo="safe", steps=2000).record()))
+    (run / "checkpoint.pt").write_bytes(b"")
+    monkeypatch.setattr(cli.sweep, "checkpoint_step", lambda d: 1000)
+    parser = cli._parser()
+    with pytest.raises(ValueError, match="is a run of 2000 steps; a resume can only extend a run"):
+        cli._train_config(parser.parse_args(["train", "--resume", str(run), "--steps", "1100"]), parser)
+    (config,), _, _ = cli._train_config(parser.parse_args(["train", "--resume", str(run), "--steps", "2000"]), parser)
+    assert config.steps == 2000
+
+
 def test_new_run_takes_every_unset_flag_from_run_config():
     """One source of defaults: a bare command line gives no field, so RunConfig's defaults apply."""
     parser = cli._parser()

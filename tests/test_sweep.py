@@ -244,6 +244,33 @@ def test_real_run_killed_after_its_checkpoint_resumes_without_duplicates(tmp_pat
     assert (run_dir / "eval" / "evaluation.csv").exists() and not (run_dir / "checkpoint.pt").exists()
 
 
+def test_a_kill_between_done_json_and_the_checkpoint_removal_loses_no_finished_run(tmp_path, monkeypatch):
+    """The close-out writes done.json, then removes checkpoint.pt: a kill at the removal leaves a run
+    that counts as finished (the next sweep skips it, never retrains it) and removes the spare
+    checkpoint then. In the other order the same kill would leave an unfinished run without its
+    checkpoint, which the next sweep would train again from step 0."""
+    spec = parse_study(FAKE).runs()[0]  # safe: the fake runner succeeds
+    run_dir = run_dir_of(tmp_path, spec)
+
+    def trained(spec, run_dir, resume, device):
+        (run_dir / "checkpoint.pt").write_text("final state")
+
+    real_unlink = Path.unlink
+
+    def killed_at_the_removal(self, missing_ok=False):
+        if self.name == "checkpoint.pt":
+            raise Killed("at the checkpoint's removal")
+        return real_unlink(self, missing_ok=missing_ok)
+
+    monkeypatch.setattr(Path, "unlink", killed_at_the_removal)
+    with pytest.raises(Killed):
+        execute_group([spec], [run_dir], EachRun(trained))
+    assert (run_dir / "done.json").exists() and (run_dir / "checkpoint.pt").exists()
+    monkeypatch.setattr(Path, "unlink", real_unlink)
+    (outcome,) = execute_group([spec], [run_dir], EachRun(never_called))
+    assert outcome.status == "skipped" and not (run_dir / "checkpoint.pt").exists()
+
+
 def train_config(spec):
     from deep.train import RunConfig
 
