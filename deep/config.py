@@ -219,6 +219,7 @@ class RunConfig:
     def validate(self) -> RunConfig:
         """Raise ValueError with a readable message for any invalid field; return self. The CLI and
         the Python API both go through here (flags are named as on the command line)."""
+        check_field_types(self)
         if self.task not in envs.TASKS:
             raise ValueError(f"unknown task {self.task!r}; choose from {', '.join(sorted(envs.TASKS))}")
         if self.algo not in ALGORITHMS:
@@ -256,8 +257,8 @@ class RunConfig:
             raise ValueError(f"--threads must be >= 1, got {self.threads}")
         if self.safety_coeff is not None and not 0.0 <= self.safety_coeff <= 1.0:
             raise ValueError(f"--safety-coeff must lie in [0, 1], got {self.safety_coeff}")
-        if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
-            raise ValueError(f"--device must be cpu or cuda, got {self.device!r}")
+        if self.device not in ("cpu", "cuda") and not (self.device.startswith("cuda:") and self.device[5:].isdigit()):
+            raise ValueError(f"--device must be cpu, cuda or cuda:N, got {self.device!r}")
         if self.precision not in PRECISION_CHOICES:
             raise ValueError(f"--precision must be one of {', '.join(PRECISION_CHOICES)}, got {self.precision!r}")
         for name, choices in (("estep_critic", TWINS), ("fidelity", FIDELITIES), ("risk_weighting", RISK_WEIGHTINGS)):
@@ -319,6 +320,26 @@ class RunConfig:
             raise ValueError(f"{path}: {e}") from None
 
 
+# What each annotated type admits: an int is a float too, a bool is neither (True would train as seed 1).
+_FIELD_TYPES = {"int": (int,), "float": (int, float), "bool": (bool,), "str": (str,)}
+
+
+def check_field_types(config) -> None:
+    """Raise ValueError naming the first field of the dataclass ``config`` whose value is not of its
+    annotated type (``int``, ``float``, ``bool``, ``str``, each optionally ``| None``): the Python API
+    and study files get the CLI's type checks (steps=2.5, compile="false" and seed=True are refused)."""
+    for f in fields(config):
+        value, annotation = getattr(config, f.name), str(f.type)
+        base, optional = annotation.removesuffix(" | None"), annotation.endswith(" | None")
+        allowed = _FIELD_TYPES.get(base)
+        if allowed is None or (value is None and optional):
+            continue
+        if isinstance(value, bool) and bool not in allowed or not isinstance(value, allowed):
+            flag = f"--{f.name.replace('_', '-')}"
+            raise ValueError(f"{flag} must be {'an' if base == 'int' else 'a'} {base}{' or None' if optional else ''}, "
+                             f"got {value!r} ({type(value).__name__})")  # fmt: skip
+
+
 def check_stackable(configs: Sequence[RunConfig]) -> None:
     """Raise ValueError unless ``configs`` are runs that differ only by seed (they can share a process)."""
     if not configs:
@@ -347,6 +368,7 @@ class EvalSettings:
     seed: int = 0
 
     def validate(self) -> EvalSettings:
+        check_field_types(self)
         for name in ("episodes", "grid", "max_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")

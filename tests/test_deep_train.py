@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import re
 from types import SimpleNamespace
 
 import gymnasium as gym
@@ -14,7 +15,7 @@ import torch
 
 from deep import cli
 from deep.cli import main
-from deep.config import Hyperparameters
+from deep.config import EvalSettings, Hyperparameters
 from deep.train import MACHINE_FIELDS, Run, RunConfig, train
 
 
@@ -220,6 +221,22 @@ def test_bad_flags_give_clear_messages(argv, message, capsys, tmp_path, monkeypa
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("steps", 2.5, "--steps must be an int, got 2.5"), ("hidden", 32.0, "--hidden must be an int"),
+    ("buffer_size", 1e6, "--buffer-size must be an int"), ("seed", True, "--seed must be an int, got True (bool)"),
+    ("compile", "false", "--compile must be a bool, got 'false'"), ("tensorboard", "no", "--tensorboard must be a bool"),
+    ("eps", "0.1", "--eps must be a float"), ("device", "cuda:abc", "--device must be cpu, cuda or cuda:N"),
+])  # fmt: skip
+def test_the_python_api_gets_the_cli_type_checks(field, value, message):
+    """RunConfig.validate refuses by name what the CLI's argument types refuse (a float step count, a
+    string for a boolean, a bool for a seed); None stays allowed where the field is optional."""
+    with pytest.raises(ValueError, match=re.escape(message)):
+        RunConfig("cartpole_swingup", **{field: value}).validate()
+    RunConfig("cartpole_swingup", threads=None, safety_coeff=None, learning_rate=1).validate()
+    with pytest.raises(ValueError, match="--episodes must be an int"):
+        EvalSettings(episodes=2.0).validate()
 
 
 def test_resume_refuses_every_flag_that_would_change_the_run(tmp_path, capsys):
