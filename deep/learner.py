@@ -4,7 +4,10 @@ that runs the pure update (deep/update.py) for all of them at once.
 ``Learner`` owns parameters, the optimizer and the random generators, draws the noise, and applies
 one optimizer step and the Polyak averaging. It holds K members (seeds) stacked along a leading axis
 and runs ``update.losses`` for all of them at once (``stacked_losses``: ``torch.func.vmap``); a
-single run is K = 1, the stack of one.
+single run is K = 1, the stack of one. In reference mode (``hp.fidelity == "reference"``) an update is
+the authors' three phases instead (``update.critic_phase``, ``estep_phase``, ``policy_phase``), each
+stacked the same way, with the temperatures solved on the host between the last two and ``KerasAdam``
+stepping each phase's parameters.
 """
 
 from __future__ import annotations
@@ -200,7 +203,7 @@ class Learner:
 
     Every parameter, Adam moment, dual, temperature warm start, normaliser, risk-weight vector and
     metric carries a leading member axis K; each member has its own generator (noise and batches).
-    One fused Adam steps the stacked parameters (Adam is elementwise, so this is K Adams); the
+    One Adam (``mpo_adam``) steps the stacked parameters (Adam is elementwise, so this is K Adams); the
     policy's gradient norm is clipped per member (``clip_grad_norms_``); Polyak averaging is one fused
     lerp. Member k is initialised exactly as a single learner with seed k (``torch.manual_seed``),
     and draws the same streams, so a stacked run is K single runs up to float reassociation in the
