@@ -23,7 +23,6 @@ networks and batches (for the test of this script; its figures are not the paper
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import itertools
 import resource
 import statistics
@@ -34,7 +33,7 @@ import torch
 
 from deep import envs
 from deep.actor import Actor, Collector
-from deep.config import FIDELITIES, PRECISIONS, REFERENCE, TWINS, Hyperparameters
+from deep.config import FIDELITIES, PRECISIONS, TWINS, Hyperparameters
 from deep.learner import Learner
 from deep.process import keep_freed_memory
 from deep.replay import ReplayBuffer
@@ -181,8 +180,7 @@ def main() -> None:
     ):  # fmt: skip
         name = (f"{algo} {precision} {estep}{' reference' if fidelity == 'reference' else ''}"
                 f"{' compiled' if compiled else ''}{f' K={k}' if k > 1 else ''}")  # fmt: skip
-        hp = Hyperparameters(precision=precision, estep_critic=estep, **small)
-        hp = dataclasses.replace(hp, **REFERENCE) if fidelity == "reference" else hp
+        hp = Hyperparameters(precision=precision, estep_critic=estep, **small).in_mode(fidelity)
         *learners[name], warmup = make_learner(algo, args.device, compiled, hp, *dims, members=k)
         print(f"{name}: warm-up (3 updates{', compile included' if compiled else ''}) {warmup:.1f} s", flush=True)
     results: dict[str, list[float]] = {f"{name} updates/s": [] for name in learners}

@@ -171,15 +171,16 @@ def _train_config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> 
             if not run_dirs:
                 parser.error(f"--resume: {args.resume} has no checkpoint.pt (nor seed*/checkpoint.pt) to resume from")
         changes = {k: v for k, v in given.items() if k in (*PROCESS_FIELDS, "steps")}
-        for d in run_dirs if args.steps is not None else ():
-            step, length = sweep.checkpoint_step(d), RunConfig.load(d).steps
+        configs = [RunConfig.load(d) for d in run_dirs]
+        for d, length in zip(run_dirs, (c.steps for c in configs)) if args.steps is not None else ():
+            step = sweep.checkpoint_step(d)
             if args.steps <= step:
                 raise ValueError(f"--steps {args.steps}: {d}'s checkpoint is at step {step}; a resume can only extend a "
                              f"run (--steps > {step})")  # fmt: skip
             if args.steps < length:  # a killed run would end shorter than it was started to be
                 raise ValueError(f"--steps {args.steps}: {d} is a run of {length} steps; a resume can only extend a "
                                  f"run (--steps >= {length})")  # fmt: skip
-        return [dataclasses.replace(RunConfig.load(d), **changes) for d in run_dirs], run_dirs, True
+        return [dataclasses.replace(c, **changes) for c in configs], run_dirs, True
     if args.task is None or args.out is None:
         parser.error("train needs TASK and --out DIR (or --resume DIR)")
     if args.seed is not None and args.seeds is not None:

@@ -97,7 +97,6 @@ class Hyperparameters:
     # REFERENCE's values in "reference" mode (RunConfig.hyperparameters).
     fidelity: str = "paper"
     init_temperature: float = 1.0  # E-step temperatures (objective, action penalty) before the first solve
-    layer_norm_eps: float = 1e-5  # F.layer_norm's default
     adam_eps: float = 1e-8
     grad_clip_eps: float = 1e-6  # scale = min(1, grad_clip / (norm + grad_clip_eps)), torch's clip_grad_norm_
 
@@ -112,15 +111,21 @@ class Hyperparameters:
         """Whether the learner is the authors' (``fidelity="reference"``)."""
         return self.fidelity == "reference"
 
+    def in_mode(self, fidelity: str) -> Hyperparameters:
+        """These hyperparameters in the learner mode ``fidelity``: "reference" takes REFERENCE's values."""
+        if fidelity not in FIDELITIES:
+            raise ValueError(f"fidelity must be one of {', '.join(FIDELITIES)}, got {fidelity!r}")
+        return dataclasses.replace(self, **REFERENCE) if fidelity == "reference" else self
+
 
 PAPER = Hyperparameters()
 # The authors' code's values where they differ from PAPER's (robust_safe_rl at commit 2d742f5; the
-# table in docs/deep.md, "Learner fidelity"). Their duals and temperatures are softplus-raw variables
-# initialised to soft_value(x) = log(expm1(x)) for x < 100, else x.
+# table in docs/deep.md, "Learner fidelity"; their networks' facts are deep/networks.py's STYLES).
+# Their duals and temperatures are softplus-raw variables initialised to soft_value(x) = log(expm1(x))
+# for x < 100, else x.
 REFERENCE = {
     "fidelity": "reference",
     "init_temperature": 10.0,
-    "layer_norm_eps": 1e-3,  # Keras LayerNormalization's default
     "adam_eps": 1e-7,  # Keras Adam's default, added outside the bias correction (deep/learner.py)
     "grad_clip_eps": 0.0,  # tf.clip_by_global_norm
     "init_log_alpha_mean": math.log(math.expm1(10.0)),
@@ -294,8 +299,7 @@ class RunConfig:
         """The paper's hyperparameters with this run's knobs."""
         knobs = ("hidden", "batch_size", "action_samples", "learning_rate", "tau", "init_log_alpha_std",
                  "estep_critic", "precision", "risk_weighting")  # fmt: skip
-        hp = dataclasses.replace(PAPER, **{k: getattr(self, k) for k in knobs})
-        return dataclasses.replace(hp, **REFERENCE) if self.fidelity == "reference" else hp
+        return dataclasses.replace(PAPER, **{k: getattr(self, k) for k in knobs}).in_mode(self.fidelity)
 
     @classmethod
     def load(cls, run_dir: Path) -> RunConfig:

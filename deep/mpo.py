@@ -40,7 +40,7 @@ def slsqp_temperature(q: np.ndarray, eps_kl: float, start: float) -> float:
     bounds=[SLSQP_BOUNDS], tol=SLSQP_TOL, options={"maxiter": SLSQP_MAXITER})`` (gradient by SciPy's
     finite differences), from the previous solve's eta. It stops well short of the optimum where the
     dual is flat: for the action penalty, whose slope at eta = 10 is at most eps_penalty = 1e-3 = tol,
-    it stops at its start (tests/test_deep_mpo.py). q (N, B) float32 values to maximise."""
+    it stops at its start (tests/test_fidelity.py). q (N, B) float32 values to maximise."""
     result = scipy.optimize.minimize(
         temperature_dual, np.array([start], dtype=np.float64), args=(np.asarray(q), eps_kl), method="SLSQP",
         bounds=[SLSQP_BOUNDS], tol=SLSQP_TOL, options={"maxiter": SLSQP_MAXITER},

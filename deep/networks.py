@@ -265,7 +265,7 @@ class GaussianPolicy(nn.Module):
 
     def __init__(self, obs_dim: int, action_dim: int, hidden: int, fidelity: str = "paper") -> None:
         super().__init__()
-        self.obs_dim, self.action_dim, self.fidelity = obs_dim, action_dim, fidelity
+        self.obs_dim, self.action_dim = obs_dim, action_dim
         style = STYLES[fidelity]
         self.std_head = style.std_head
         self.net = EnsembleMLP(1, obs_dim, 2 * action_dim, hidden, style.policy_output_scale, style)

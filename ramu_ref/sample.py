@@ -88,7 +88,8 @@ def sample_risk_unsorted_2023(samples: Array, weights: Any, axis: int = -1) -> A
     order in which the samples happen to be drawn, so it is no function of their empirical
     distribution: not law invariant, and not monotone (tests/test_risk_measures.py holds
     counterexamples to both). It is translation equivariant and positively homogeneous (the weights
-    are a permutation of w, summing to one). Ties follow the stable argsort.
+    are a permutation of w, summing to one) as long as the shift or scaling makes no ties by
+    rounding, which can reorder the pairing. Ties follow the stable argsort.
 
     Args:
         samples: (..., n, ...) numpy array or torch tensor; weights: (n,) from `sample_weights`.

@@ -36,7 +36,6 @@ from test_deep_helpers import ACTION_DIM, CONVERGED_SOLVE, OBS_DIM, small_hp
 from test_deep_train import ContextualBandit, Killed, rows_without_machine_columns
 
 from deep.cli import main, seed_list
-from deep.config import REFERENCE
 from deep.learner import Learner
 from deep.replay import ReplayBuffer
 from deep.study import RunSpec, parse_study
@@ -83,7 +82,7 @@ def test_stacked_member_k_is_the_single_learner_with_seed_k(algo, fidelity):
     instead must fall outside the tolerance."""
     hp, seeds, updates, every = small_hp(temperature_iterations=CONVERGED_SOLVE), (4, 0, 7), 300, 25
     if fidelity == "reference":  # the authors' learner: its host temperature solve sees each member alone
-        hp, updates = dataclasses.replace(hp, **REFERENCE), 100
+        hp, updates = hp.in_mode("reference"), 100
     buffers = [filled_buffer(s) for s in seeds]
     stacked = Learner(OBS_DIM, ACTION_DIM, target_spec(algo), hp, "cpu", seeds)
     singles = [Learner(OBS_DIM, ACTION_DIM, target_spec(algo), hp, "cpu", s) for s in seeds]

@@ -5,7 +5,6 @@ checked against values computed here by hand from the authors' code's documented
 from __future__ import annotations
 
 import copy
-import dataclasses
 import math
 
 import numpy as np
@@ -17,7 +16,7 @@ from test_deep_helpers import ACTION_DIM, OBS_DIM, random_batch, small_hp
 
 from deep import mpo, update
 from deep.actor import Collector, rewards_to_go
-from deep.config import REFERENCE, RunConfig
+from deep.config import RunConfig
 from deep.learner import KerasAdam, Learner, clip_grad_norms_
 from deep.networks import (
     STYLES,
@@ -34,7 +33,7 @@ from deep.update import target_spec
 
 
 def reference_hp(**overrides):
-    return dataclasses.replace(small_hp(**overrides), **REFERENCE)
+    return small_hp(**overrides).in_mode("reference")
 
 
 def two_action_kl(eta: float, gap: float) -> float:
@@ -333,6 +332,9 @@ def test_fidelity_is_validated_recorded_and_refused_where_it_does_not_apply():
     config = RunConfig("cartpole_swingup", algo="safe", fidelity="reference").validate()
     assert config.record()["fidelity"] == "reference" and config.hyperparameters().reference
     assert config.hyperparameters().init_log_alpha_std == 100.0
+    assert small_hp().in_mode("paper") == small_hp() and small_hp().in_mode("reference").adam_eps == 1e-7
+    with pytest.raises(ValueError, match="fidelity must be one of paper, reference, got 'tf'"):
+        small_hp().in_mode("tf")
     with pytest.raises(ValueError, match="--fidelity must be one of paper, reference"):
         RunConfig("cartpole_swingup", fidelity="tf").validate()
     with pytest.raises(ValueError, match="--fidelity reference is not available for --algo adv"):
