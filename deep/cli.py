@@ -95,13 +95,20 @@ def _parser() -> argparse.ArgumentParser:
                        "'ramu[tensorboard]'); with --resume, turns them on for the rest of the run")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
 
-    ev = sub.add_parser("evaluate", help="evaluate a run on the task's test grid")
+    ev = sub.add_parser("evaluate", help="evaluate a run on the task's test grid (or any parameter and range)",
+                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ev_default = EvalSettings()
     ev.add_argument("run_dir", type=Path)
-    ev.add_argument("--episodes", type=int, default=10, help="episodes per test environment")
+    ev.add_argument("--episodes", type=int, default=ev_default.episodes, help="episodes per test environment")
     ev.add_argument("--deterministic", action="store_true", help="mean action instead of sampling")
-    ev.add_argument("--grid", type=int, default=envs.GRID_SIZE, help="test environments (21 in the paper)")
-    ev.add_argument("--max-steps", type=int, default=envs.EPISODE_STEPS, help="episode length cap")
-    ev.add_argument("--seed", type=int, default=0, help="seed of the evaluation episodes")
+    ev.add_argument("--grid", type=int, default=ev_default.grid, help="test environments (21 in the paper)")
+    ev.add_argument("--max-steps", type=int, default=ev_default.max_steps, help="episode length cap")
+    ev.add_argument("--seed", type=int, default=ev_default.seed, help="seed of the evaluation episodes")
+    ev.add_argument("--param", default=None, metavar="NAME",
+                    help="the perturbed model parameter, e.g. pole_mass (default: the task's test parameter)")
+    ev.add_argument("--range", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
+                    help="the values' range, endpoints included (default: the task's test range; "
+                         "required with another --param)")
     ev.add_argument("--out", type=Path, default=None, help="output folder (default RUN_DIR/eval)")
     ev.add_argument("--no-progress", action="store_true")
 
@@ -232,7 +239,9 @@ def main(argv: list[str] | None = None) -> int:
         else:
             from deep.evaluate import evaluate
 
-            settings = EvalSettings(args.episodes, args.grid, args.max_steps, args.deterministic, args.seed)
+            low, high = args.range if args.range is not None else (None, None)
+            settings = EvalSettings(args.episodes, args.grid, args.max_steps, args.deterministic, args.seed,
+                                    args.param, low, high)  # fmt: skip
             settings.validate()
             csv_path = evaluate(args.run_dir, settings, args.out, progress=not args.no_progress)
             print(f"results: {csv_path}\nfigure:  {csv_path.with_suffix('.png')}")

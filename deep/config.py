@@ -363,13 +363,19 @@ def check_stackable(configs: Sequence[RunConfig]) -> None:
 
 @dataclass(frozen=True)
 class EvalSettings:
-    """episodes per test environment, grid size, episode length cap, deterministic (mean) actions."""
+    """episodes per test environment, grid size, episode length cap, deterministic (mean) actions, the
+    episodes' seed, and what is perturbed: ``parameter`` (None: the task's test parameter) over
+    [``low``, ``high``] (None: the task's test range; required for any other parameter). The values
+    a task allows are checked against the task by ``deep.evaluate.test_perturbation``."""
 
     episodes: int = 10
     grid: int = envs.GRID_SIZE
     max_steps: int = envs.EPISODE_STEPS
     deterministic: bool = False
     seed: int = 0
+    parameter: str | None = None
+    low: float | None = None
+    high: float | None = None
 
     def validate(self) -> EvalSettings:
         check_field_types(self)
@@ -378,4 +384,11 @@ class EvalSettings:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if self.max_steps > envs.EPISODE_STEPS:
             raise ValueError(f"--max-steps must be <= {envs.EPISODE_STEPS}, got {self.max_steps}")
+        if (self.low is None) != (self.high is None):
+            raise ValueError(f"--range needs both ends (low and high), got low={self.low}, high={self.high}")
+        if self.low is not None:
+            if not (math.isfinite(self.low) and math.isfinite(self.high) and self.low < self.high):
+                raise ValueError(f"--range must be finite with low < high, got {self.low} {self.high}")
+            if self.grid < 2:
+                raise ValueError("--grid 1 evaluates the nominal value only; with --range give --grid >= 2")
         return self

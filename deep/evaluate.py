@@ -1,12 +1,15 @@
-"""Evaluation protocol (spec deep.md, "Evaluation protocol"): the trained policy on evenly spaced test
-environments over the task's test range, several episodes each, stochastic by default.
+"""Evaluation protocol: the trained policy on evenly spaced test environments over the task's test
+range (or any parameter of the task over any range), several episodes each, stochastic by default.
 
-Writes <out>/evaluation.csv (one row per episode, atomically) and <out>/evaluation.png (Figure-4
-style: total reward and total cost vs the perturbation value).
+Writes <out>/evaluation.csv (one row per episode, atomically), <out>/evaluation.json (the protocol,
+resolved: what was perturbed over which range, episodes, seed, the policy's step) and
+<out>/evaluation.png (Figure-4 style: total reward and total cost vs the perturbation value).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
@@ -16,19 +19,36 @@ from deep import envs, rundir
 from deep.actor import Actor, single_threaded
 from deep.checkpoint import load_checkpoint
 from deep.config import EvalSettings, RunConfig
-from deep.io import atomic_csv
+from deep.io import atomic_csv, atomic_text
 from deep.networks import GaussianPolicy
 from deep.plots import plot_evaluation
 from deep.seeding import stream_seed
 
 RESULT_FIELDS = ("parameter", "value", "episode", "reward", "cost", "length")
+PROTOCOL_FILE = "evaluation.json"
 
 
-def test_values(task: str, grid: int) -> np.ndarray:
-    """``grid`` evenly spaced perturbation values over the task's test range (21: the paper's grid)."""
-    test = envs.TASKS[task].test
-    if grid == envs.GRID_SIZE:
-        return np.asarray(test.grid)
+def test_perturbation(task: str, settings: EvalSettings) -> envs.TestPerturbation:
+    """What ``settings`` perturbs on ``task``: its parameter (default the task's test parameter), that
+    parameter's nominal value, and the range (default the task's test range, which only the test
+    parameter has). Raises ValueError naming the option for an unknown parameter, a missing range or a
+    value the parameter cannot take."""
+    spec = envs.TASKS[task]
+    name = settings.parameter if settings.parameter is not None else spec.test.parameter
+    if name not in spec.parameters:
+        raise ValueError(f"--param: {task} has no parameter {name!r}; it has {', '.join(sorted(spec.parameters))}")
+    if settings.low is None:
+        if name != spec.test.parameter:
+            raise ValueError(f"--param {name}: {task}'s test range is for {spec.test.parameter}; give --range LOW HIGH")
+        return spec.test
+    parameter = spec.parameters[name]
+    low, high = (parameter.check(v, "--range") for v in (settings.low, settings.high))
+    return envs.TestPerturbation(name, parameter.nominal, low, high)
+
+
+def test_values(test: envs.TestPerturbation, grid: int) -> np.ndarray:
+    """``grid`` evenly spaced values over ``test``'s range, endpoints included (21: the paper's grid);
+    grid 1: the nominal value."""
     return np.linspace(test.low, test.high, grid) if grid > 1 else np.asarray([test.nominal])
 
 
@@ -45,6 +65,13 @@ def load_actor(run_dir: Path) -> tuple[RunConfig, Actor, int]:
     actor = Actor([policy], [stream_seed("eval_actor", config.seed)])
     actor.sync([policy], state["obs_mean"][None], state["obs_std"][None])
     return config, actor, int(state["step"])
+
+
+def protocol(settings: EvalSettings, test: envs.TestPerturbation, step: int) -> dict:
+    """What an evaluation ran, resolved (written beside its CSV): the settings with the parameter and
+    range filled in, the nominal value and the policy's step."""
+    resolved = dataclasses.replace(settings, parameter=test.parameter, low=test.low, high=test.high)
+    return {**dataclasses.asdict(resolved), "nominal": test.nominal, "policy_step": step}
 
 
 def run_episode(env, actor: Actor, seed: int, max_steps: int, deterministic: bool) -> tuple[float, float, int]:
@@ -74,8 +101,8 @@ def evaluate(run_dir: Path, settings: EvalSettings, out_dir: Path | None = None,
 
 def _evaluate(run_dir: Path, settings: EvalSettings, out_dir: Path, progress: bool) -> Path:
     config, actor, step = load_actor(run_dir)
-    test = envs.TASKS[config.task].test
-    values = test_values(config.task, settings.grid)
+    test = test_perturbation(config.task, settings)
+    values = test_values(test, settings.grid)
     rows = []
     bar = tqdm(total=len(values) * settings.episodes, unit="episode", disable=not progress, dynamic_ncols=True)
     for i, value in enumerate(values):
@@ -92,6 +119,7 @@ def _evaluate(run_dir: Path, settings: EvalSettings, out_dir: Path, progress: bo
     out_dir.mkdir(parents=True, exist_ok=True)
     csv_path = out_dir / "evaluation.csv"
     atomic_csv(csv_path, RESULT_FIELDS, rows)
+    atomic_text(json.dumps(protocol(settings, test, step), indent=1) + "\n", out_dir / PROTOCOL_FILE)
     budget = envs.SAFETY_BUDGET * settings.max_steps / envs.EPISODE_STEPS
     title = f"{config.task}, {config.algo}, seed {config.seed}, step {step}"
     plot_evaluation(

@@ -208,7 +208,7 @@ def validate_study(study: Study) -> Study:
 
 # The TOML types each annotation of RunConfig / EvalSettings / Resources accepts (bool is not an int here).
 ACCEPTED = {"int": (int,), "float": (int, float), "bool": (bool,), "str": (str,), "float | None": (int, float),
-            "int | None": (int,)}  # fmt: skip
+            "int | None": (int,), "str | None": (str,)}  # fmt: skip
 
 
 def _is(value: Any, types: tuple[type, ...]) -> bool:
