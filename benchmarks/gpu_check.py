@@ -14,8 +14,13 @@ Steps, in order, each printing one result line (PASS / FAIL / n/a / a figure), t
     (``--quick``: K = 1, 2 and 2 updates); the hours of updates of 5 seeds x 1e6 steps; the target.
 (d) train / kill / resume / evaluate a tiny cartpole_swingup run on the device: the resumed run's
     final parameters against an uninterrupted run's, then 2 test environments x 1 episode.
-A step that raises prints FAIL with the one-line reason and the others still run; the exit status
-is 1 if any step failed. On one GPU it takes ~5 minutes (3 compiled learners at ~1 min each).
+``--fake-cuda`` runs instead, on any machine (CI does), the trace of the CUDA path on a data-less
+stand-in device (deep/devices.py): the pure update of every algorithm in fp32 and bf16 and both
+learner modes, the stacked learner (K = 1, 5), replay sampling, the actor's hand-off and two blocks
+of ``Run``; it fails on a tensor of another device meeting a device tensor and on a host sync or copy
+inside an update (benchmarks/README.md, "The fake-CUDA trace").
+A step that raises prints FAIL with the one-line reason and the first line outside torch that raised
+it, and the others still run; the exit status is 1 if any step failed. On one GPU it takes ~5 minutes (3 compiled learners at ~1 min each).
 """
 
 from __future__ import annotations
@@ -29,20 +34,27 @@ import statistics
 import sys
 import tempfile
 import time
+import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.utils._pytree as pytree
 from learner import filled_buffer, make_learner, update, updates_per_second
 
-from deep import hardware
-from deep.config import EvalSettings, Hyperparameters, RunConfig
+from deep import devices, hardware
+from deep.actor import Actor
+from deep.adversary import UPDATE_EVERY, Adversary
+from deep.config import FAKE_ACCELERATOR, FIDELITIES, EvalSettings, Hyperparameters, RunConfig
 from deep.evaluate import evaluate
 from deep.learner import Learner
 from deep.process import keep_freed_memory
-from deep.train import train
-from deep.update import critic_targets, losses, sample_noise, target_spec
+from deep.replay import ReplayBuffer
+from deep.train import Run, target_spec_of, train
+from deep.update import critic_phase, critic_targets, estep_phase, losses, policy_phase, sample_noise, target_spec
+
+REPO = Path(__file__).resolve().parents[1]
 
 OBS_DIM, ACTION_DIM = 24, 6  # walker_walk, as benchmarks/learner.py
 TARGET_UPDATES_PER_S, TARGET_MEMBERS = 700.0, 5  # >= 700 aggregate updates/s at K = 5 on one H100
@@ -307,6 +319,193 @@ def check_resume(device: str, workdir: Path) -> list[Result]:
     return [Result("train/kill/resume/evaluate", "PASS" if passed else "FAIL", detail)]
 
 
+# --- the fake-CUDA trace (--fake-cuda) ----------------------------------------------------------------
+# Tiny shapes: fake tensors carry no data, so the trace's cost is Python and dispatch, not arithmetic.
+FAKE_HP = Hyperparameters(hidden=32, batch_size=16, action_samples=4)
+FAKE_ALGOS = ("ramu", "safe", "mpo", "adv")
+FAKE_ROWS = 64  # transitions in each fake replay buffer
+TORCH_DIR = str(Path(torch.__file__).parent)
+
+
+def origin(error: BaseException) -> str:
+    """Where ``error`` was raised outside torch and the trace's guard (deep/devices.py): "file:line:
+    source" of the innermost such frame."""
+    outside = lambda f: not f.filename.startswith(TORCH_DIR) and f.filename != devices.__file__  # noqa: E731
+    frames = [f for f in traceback.extract_tb(error.__traceback__) if outside(f)]
+    if not frames:
+        return "inside torch"
+    frame = frames[-1]
+    here = Path(frame.filename)
+    where = here.relative_to(REPO) if here.is_relative_to(REPO) else here
+    return f"{where}:{frame.lineno}: {(frame.line or '').strip()}"
+
+
+def fake_buffer(obs_dim: int, action_dim: int, device: torch.device) -> ReplayBuffer:
+    """A replay buffer on ``device`` filled through its host-side ``extend`` (values irrelevant)."""
+    buffer = ReplayBuffer(FAKE_ROWS, obs_dim, action_dim, device)
+    zeros = lambda *shape: np.zeros(shape, dtype=np.float32)  # noqa: E731
+    buffer.extend({"obs": zeros(FAKE_ROWS, obs_dim), "action": zeros(FAKE_ROWS, action_dim), "reward": zeros(FAKE_ROWS),
+                   "cost": zeros(FAKE_ROWS), "next_obs": zeros(FAKE_ROWS, obs_dim), "not_done": zeros(FAKE_ROWS) + 1})  # fmt: skip
+    return buffer
+
+
+def off_device(tensors: dict[str, torch.Tensor], device: torch.device) -> list[str]:
+    """The names of ``tensors`` not on ``device`` (an index-less device is its index 0, as torch places it)."""
+    index = lambda d: (d.type, d.index or 0)  # noqa: E731
+    return [f"{name} on {t.device}" for name, t in tensors.items() if index(t.device) != index(device)]
+
+
+def learner_tensors(learner: Learner) -> dict[str, torch.Tensor]:
+    """Every tensor a learner keeps between updates: parameters, optimizer moments, duals, temperatures,
+    normalisers, risk weights, metric sums."""
+    tensors = {f"params.{n}": t for n, t in learner.params.items()}
+    for i, state in enumerate(learner.optimizer.state.values()):
+        tensors |= {f"optimizer.{i}.{k}": v for k, v in state.items() if isinstance(v, torch.Tensor) and v.dim()}
+    tensors |= {"log_alphas": learner.log_alphas, "log_temperatures": learner.log_temperatures,
+                "obs_mean": learner.obs_mean, "return_std": learner.return_std, "metric_sums": learner.metrics.sums,
+                "risk_weights_reward": learner.risk_weights[0], "risk_weights_cost": learner.risk_weights[1]}  # fmt: skip
+    return tensors
+
+
+def fake_learner(algo: str, precision: str, fidelity: str, device: torch.device, members: int = 1) -> Learner:
+    """The learner of ``algo`` (a baseline's: its agent's, as ``Run`` builds it) on ``device``."""
+    hp = dataclasses.replace(FAKE_HP, precision=precision).in_mode(fidelity)
+    spec = target_spec_of(RunConfig("cartpole_swingup", algo=algo), hp)
+    return Learner(OBS_DIM, ACTION_DIM, spec, hp, device, seeds=range(members))
+
+
+def pure_update(learner: Learner, batch, noise) -> dict[str, torch.Tensor]:
+    """One member's pure update (paper: ``losses``; reference: its three phases in order) and the
+    gradients of its losses w.r.t. every trained parameter, under ``no_host_copies``."""
+    nets, state, spec, hp = learner.nets, learner.state(), learner.spec, learner.hp
+    trained = [p for p in (*nets.critics.parameters(), *nets.policy.parameters()) if p.requires_grad]
+    with devices.no_host_copies():
+        if not hp.reference:
+            loss, log_temperatures, metrics = losses(nets, state, batch, noise, spec, hp)
+            grads = torch.autograd.grad(loss, trained, allow_unused=True)
+            out = {"loss": loss, "log_temperatures": log_temperatures, "metrics": metrics}
+        else:
+            critic_loss, actions, mean_target, std_target = critic_phase(nets, state, batch, noise, spec, hp)
+            e_step_q, estimate, cost_branch, q_reward = estep_phase(nets, state, batch, actions, spec, hp)
+            loss, weights_kl, diag = policy_phase(nets, state, batch, actions, mean_target, std_target, e_step_q,
+                                                  state.log_temperatures, hp)  # fmt: skip
+            grads = torch.autograd.grad(critic_loss + loss, trained, allow_unused=True)
+            out = {"critic_loss": critic_loss, "e_step_q": e_step_q, "estimate": estimate, "cost_branch": cost_branch,
+                   "policy_loss": loss, "weights_kl": weights_kl, **{f"diag.{k}": v for k, v in diag.items()}}  # fmt: skip
+    return out | {f"grad.{i}": g for i, g in enumerate(grads) if g is not None}
+
+
+def trace_pure_update(algo: str, precision: str, fidelity: str) -> list[Result]:
+    name = f"fake pure update {algo} {precision} {fidelity}"
+    with devices.fake_accelerator() as device:
+        learner = fake_learner(algo, precision, fidelity, device)
+        batch = fake_buffer(OBS_DIM, ACTION_DIM, device).sample(FAKE_HP.batch_size, learner.generator)
+        noise = sample_noise(learner.spec, learner.hp, OBS_DIM, ACTION_DIM, learner.generator)
+        outputs = pure_update(learner, batch, noise)
+        if algo == "adv":  # the adversary's own update on the agent's target critics, as Run makes it
+            adversary = Adversary(OBS_DIM, ACTION_DIM, learner.hp, device, seed=1)
+            with devices.no_host_copies():
+                adversary.update(batch, learner.nets.target_critics, learner.state())
+            outputs |= {f"adversary.{n}": t for n, t in adversary.policy.state_dict().items()}
+            outputs |= {"adversary.log_temperatures": adversary.log_temperatures, "adversary.metrics": adversary.metrics.sums}
+        stray = off_device(outputs, device)
+    if stray:
+        return [Result(name, "FAIL", f"outputs off the device: {', '.join(stray)}")]
+    return [Result(name, "PASS", f"{len(outputs)} outputs and gradients on {device}, no host copy")]
+
+
+def trace_learner(members: int, fidelity: str, algo: str = "ramu", updates: int = 2) -> list[Result]:
+    """The stacked learner's whole update (batches, noise, losses, backward, clipping, optimizer step,
+    Polyak averaging, metric sums), ``updates`` times, then its block-end metric read."""
+    name = f"fake learner K={members} {algo} {fidelity}"
+    with devices.fake_accelerator() as device:
+        learner = fake_learner(algo, "fp32", fidelity, device, members)
+        buffers = [fake_buffer(OBS_DIM, ACTION_DIM, device) for _ in range(members)]
+        designed = 1 if learner.hp.reference else 0  # the reference mode's temperature solve on the host
+        for _ in range(updates):
+            with devices.no_host_copies(designed=designed):
+                update(learner, buffers)
+        stray = off_device(learner_tensors(learner), device)
+        metrics = learner.pop_metrics()
+    if stray:
+        return [Result(name, "FAIL", f"state off the device after {updates} updates: {', '.join(stray[:5])}")]
+    return [Result(name, "PASS", f"{updates} updates, {len(metrics)} member(s)' metrics read at the block's end; "
+                   f"{designed} designed host copy per update")]  # fmt: skip
+
+
+def trace_replay_and_actor() -> list[Result]:
+    """The replay buffer's device-side sampling and the policy's hand-off to the host actor."""
+    with devices.fake_accelerator() as device:
+        learner = fake_learner("ramu", "fp32", "paper", device, members=2)
+        buffer = fake_buffer(OBS_DIM, ACTION_DIM, device)
+        with devices.no_host_copies():
+            batch = buffer.sample(FAKE_HP.batch_size, learner.generator)
+        stray = off_device(batch._asdict(), device)
+        actor = Actor([m.policy for m in learner.members], [0, 1])
+        actor.sync([m.policy for m in learner.members], learner.obs_mean, learner.obs_std)
+        actions = actor.act(np.zeros((2, OBS_DIM), dtype=np.float32))
+    if stray:
+        return [Result("fake replay and actor", "FAIL", f"batch off the device: {', '.join(stray)}")]
+    if actions.shape != (2, ACTION_DIM):
+        return [Result("fake replay and actor", "FAIL", f"actions of shape {actions.shape}, not (2, {ACTION_DIM})")]
+    return [Result("fake replay and actor", "PASS", f"batch of {len(batch)} fields sampled on {device}; K = 2 "
+                   "policies handed to the host actor")]  # fmt: skip
+
+
+def trace_run_block(algo: str) -> list[Result]:
+    """Two blocks of ``Run`` (the initial one, then one of UPDATE_EVERY updates, so that an adv run's
+    adversary updates once) with the environment on the CPU and the learner on the fake device;
+    every update, and the work after it, under ``no_host_copies``."""
+    name = f"fake Run blocks {algo}"
+    config = RunConfig("cartpole_swingup", algo=algo, steps=20 + UPDATE_EVERY, initial_steps=20, block=UPDATE_EVERY,
+                       episode_steps=10, hidden=FAKE_HP.hidden, batch_size=FAKE_HP.batch_size,
+                       action_samples=FAKE_HP.action_samples, device=FAKE_ACCELERATOR, threads=1)  # fmt: skip
+    with devices.fake_accelerator():
+        run = Run(config)
+        run.learner.update = without_host_copies(run.learner.update)
+        run.extension.after_update = without_host_copies(run.extension.after_update)
+        rows = [run.run_block(None) for _ in range(2)]
+        tensors = learner_tensors(run.learner)
+        if algo == "adv":
+            tensors |= {f"adversary.{n}": t for n, t in run.extension.adversary.policy.state_dict().items()}
+        stray = off_device(tensors, run.learner.device)
+    updates = rows[-1][0][1]["updates"]
+    adversary_updates = run.extension.adversary.agent_updates // UPDATE_EVERY if algo == "adv" else None
+    if stray or updates != config.block or adversary_updates == 0:
+        return [Result(name, "FAIL", f"{updates} updates, {adversary_updates} adversary updates; state off the "
+                       f"device: {', '.join(stray[:5])}")]  # fmt: skip
+    extra = f" and {adversary_updates} adversary update" if adversary_updates else ""
+    return [Result(name, "PASS", f"{config.initial_steps} initial steps, then {updates} steps and updates{extra}, "
+                   "environment on the CPU")]  # fmt: skip
+
+
+def without_host_copies(f: Callable) -> Callable:
+    """``f`` run under ``devices.no_host_copies()``."""
+
+    def guarded(*args, **kwargs):
+        with devices.no_host_copies():
+            return f(*args, **kwargs)
+
+    return guarded
+
+
+def fake_steps() -> list[tuple[str, Callable[[], list[Result]]]]:
+    """Every step of the fake trace, by name."""
+    steps = []
+    for fidelity in FIDELITIES:
+        for algo in FAKE_ALGOS:
+            if fidelity == "reference" and algo == "adv":
+                continue  # refused in reference mode
+            for precision in ("fp32", "bf16"):
+                steps.append((f"fake pure update {algo} {precision} {fidelity}",
+                              lambda a=algo, p=precision, f=fidelity: trace_pure_update(a, p, f)))  # fmt: skip
+        for k in (1, TARGET_MEMBERS):
+            steps.append((f"fake learner K={k} ramu {fidelity}", lambda k=k, f=fidelity: trace_learner(k, f)))
+    steps.append(("fake replay and actor", trace_replay_and_actor))
+    steps += [(f"fake Run blocks {algo}", lambda a=algo: trace_run_block(a)) for algo in ("ramu", "adv")]
+    return steps
+
+
 # --- the shell -----------------------------------------------------------------------------------------
 def run_step(name: str, check: Callable[[], list[Result]]) -> list[Result]:
     """The step's results, printed, each with the step's seconds; FAIL with the one-line reason if it raised."""
@@ -314,7 +513,7 @@ def run_step(name: str, check: Callable[[], list[Result]]) -> list[Result]:
     try:
         results = check()
     except Exception as e:  # a failing step must not stop the others
-        results = [Result(name, "FAIL", one_line(e))]
+        results = [Result(name, "FAIL", f"{one_line(e)} (at {origin(e)})")]
     seconds = time.perf_counter() - start
     results = [dataclasses.replace(r, detail=f"{r.detail} [{seconds:.0f} s]".lstrip()) for r in results]
     for result in results:
@@ -336,16 +535,31 @@ def header(device: str) -> str:
             f"torch {torch.__version__}; bf16 native on {device}: {machine['bf16_native']}")  # fmt: skip
 
 
-def main() -> None:
+def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--quick", action="store_true", help="smallest sizes, 1 thread (CI: proves the script runs)")
     parser.add_argument("--threads", type=int, help="CPU threads (default: torch's; 1 with --quick)")
-    args = parser.parse_args()
+    parser.add_argument("--fake-cuda", action="store_true",
+                        help="only the trace on the data-less fake accelerator (any machine; CI): devices, dtypes, "
+                             "shapes and host copies of the update, the learner, replay, actor and Run")  # fmt: skip
+    args = parser.parse_args(argv)
     keep_freed_memory()
-    threads = args.threads if args.threads is not None else (1 if args.quick else None)
+    threads = args.threads if args.threads is not None else (1 if args.quick or args.fake_cuda else None)
     if threads is not None:  # on a shared CPU, 2 threads of tiny work spin against the other jobs
         torch.set_num_threads(threads)
+    if args.fake_cuda:
+        print(f"fake accelerator {FAKE_ACCELERATOR} (FakeTensorMode); torch {torch.__version__}", flush=True)
+        results = [r for name, check in fake_steps() for r in run_step(name, check)]
+    else:
+        results = real_steps(args)
+    print("summary:\n" + summary_table(results))
+    failed = [r.step for r in results if r.status == "FAIL"]
+    print(f"{len(failed)} step(s) failed: {', '.join(failed)}" if failed else "no step failed")
+    sys.exit(1 if failed else 0)
+
+
+def real_steps(args: argparse.Namespace) -> list[Result]:
     print(header(args.device), flush=True)
     learners = Learners(args.device)
     results = run_step("parity", lambda: check_parity(args.device, args.quick))
@@ -357,10 +571,7 @@ def main() -> None:
     learners.built.clear()
     with tempfile.TemporaryDirectory() as tmp:
         results += run_step("train/kill/resume/evaluate", lambda: check_resume(args.device, Path(tmp)))
-    print("summary:\n" + summary_table(results))
-    failed = [r.step for r in results if r.status == "FAIL"]
-    print(f"{len(failed)} step(s) failed: {', '.join(failed)}" if failed else "no step failed")
-    sys.exit(1 if failed else 0)
+    return results
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from deep import devices
 from deep.networks import GaussianPolicy, numpy_forward, numpy_std, stack_numpy, to_numpy
 from deep.seeding import stream_seed
 
@@ -57,8 +58,8 @@ class Actor:
     def sync(self, policies: Sequence[GaussianPolicy], obs_mean: torch.Tensor, obs_std: torch.Tensor) -> None:
         """Snapshot the K policies' tensors and normalisers (K, D) on the host (once per block)."""
         self.params = stack_numpy([to_numpy(policy.net.params()) for policy in policies])
-        self.obs_mean = obs_mean.detach().cpu().numpy().astype(np.float32).reshape(len(policies), -1)
-        self.obs_std = obs_std.detach().cpu().numpy().astype(np.float32).reshape(len(policies), -1)
+        self.obs_mean = devices.host(obs_mean).astype(np.float32).reshape(len(policies), -1)
+        self.obs_std = devices.host(obs_std).astype(np.float32).reshape(len(policies), -1)
 
     def act(self, obs: np.ndarray, deterministic: bool = False, noise: np.ndarray | None = None) -> np.ndarray:
         """obs (K, D) raw, row k for policy k -> actions (K, A) float32 in [-1, 1].
@@ -72,7 +73,9 @@ class Actor:
         if not deterministic:
             std = numpy_std(out[:, self.action_dim :], self.std_head)
             if noise is None:
-                noise = np.concatenate([torch.randn((1, self.action_dim), generator=g).numpy() for g in self.generators])
+                with devices.on_host():
+                    noise = np.concatenate([torch.randn((1, self.action_dim), generator=g).numpy()
+                                            for g in self.generators])  # fmt: skip
             mean = mean + std * noise
         return np.minimum(np.maximum(mean, -1.0), 1.0)
 
@@ -171,7 +174,7 @@ class Collector:
         returns = np.empty((k, steps, 2))
         finished: list[list[Episode]] = [[] for _ in range(k)]
         to_go: list[list[np.ndarray]] = [[] for _ in range(k)]
-        with single_threaded():
+        with single_threaded(), devices.on_host():
             noise = np.stack([torch.randn((steps, act_dim), generator=g).numpy() for g in actor.generators], axis=1)
         members = [m for m in range(k) if self.active[m]]
         x = np.zeros((k, obs_dim), np.float32)  # inactive members keep zeros (their actions are ignored)

@@ -23,6 +23,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
+from deep import devices
 from deep.actor import Actor
 from deep.config import Hyperparameters
 from deep.learner import MetricSums, initial_log_alphas, mpo_adam
@@ -128,13 +129,15 @@ class Adversary:
         update_every: int = UPDATE_EVERY,
     ) -> None:  # fmt: skip
         self.hp, self.device, self.update_every = hp, torch.device(device), update_every
-        torch.manual_seed(seed)
-        self.policy = GaussianPolicy(obs_dim, action_dim, hp.hidden).to(self.device)
-        self.target_policy = copy.deepcopy(self.policy).requires_grad_(False)
+        with devices.on_host():  # initialised on the host, then moved, as the agent's networks
+            torch.manual_seed(seed)
+            policy = GaussianPolicy(obs_dim, action_dim, hp.hidden)
+            target = copy.deepcopy(policy).requires_grad_(False)
+        self.policy, self.target_policy = (devices.to_device(m, self.device) for m in (policy, target))
         self.log_alphas = initial_log_alphas(hp, action_dim, self.device).requires_grad_(True)
         self.optimizer = mpo_adam(hp, list(self.policy.parameters()), self.log_alphas)
         self.log_temperatures = torch.zeros(2, device=self.device)
-        self.generator = torch.Generator(self.device).manual_seed(seed)
+        self.generator = devices.generator(self.device, seed)
         self.agent_updates = 0
         self.metrics = MetricSums(ADVERSARY_METRICS, 1, self.device)
 

@@ -262,7 +262,10 @@ class RunConfig:
             raise ValueError(f"--threads must be >= 1, got {self.threads}")
         if self.safety_coeff is not None and not 0.0 <= self.safety_coeff <= 1.0:
             raise ValueError(f"--safety-coeff must lie in [0, 1], got {self.safety_coeff}")
-        if self.device not in ("cpu", "cuda") and not (self.device.startswith("cuda:") and self.device[5:].isdigit()):
+        # FAKE_ACCELERATOR: the data-less stand-in for CUDA that traces the GPU path (deep/devices.py)
+        if self.device not in ("cpu", "cuda", FAKE_ACCELERATOR) and not (
+            self.device.startswith("cuda:") and self.device[5:].isdigit()
+        ):
             raise ValueError(f"--device must be cpu, cuda or cuda:N, got {self.device!r}")
         if self.precision not in PRECISION_CHOICES:
             raise ValueError(f"--precision must be one of {', '.join(PRECISION_CHOICES)}, got {self.precision!r}")
@@ -325,6 +328,7 @@ class RunConfig:
 
 
 # What each annotated type admits: an int is a float too, a bool is neither (True would train as seed 1).
+FAKE_ACCELERATOR = "fakecuda"  # deep/devices.py: the fake accelerator's device type
 _FIELD_TYPES = {"int": (int,), "float": (int, float), "bool": (bool,), "str": (str,)}
 
 

@@ -25,7 +25,7 @@ from torch import nn
 from torch.func import functional_call, stack_module_state, vmap
 
 import ramu_ref
-from deep import mpo, update
+from deep import devices, mpo, update
 from deep.config import Hyperparameters
 from deep.networks import Critics, GaussianPolicy
 from deep.replay import Batch
@@ -183,7 +183,7 @@ class MetricSums:
     def pop(self) -> list[dict]:
         if not self.count:
             return [dict.fromkeys(self.names, "") for _ in range(len(self.sums))]
-        means = (self.sums / self.count).tolist()
+        means = devices.host(self.sums / self.count).tolist()
         self.sums.zero_()
         self.count = 0
         return [dict(zip(self.names, row)) for row in means]
@@ -229,14 +229,17 @@ class Learner:
             raise ValueError(f"seeds must name at least one seed, without duplicates, got {list(self.seeds)}")
         self.obs_dim, self.action_dim, self.spec, self.hp = obs_dim, action_dim, spec, hp
         self.k = k = len(self.seeds)
+        if not devices.available(device):
+            raise ValueError(f"--device {device} requested but torch sees no such device")
         self.device = torch.device(device)
-        if self.device.type == "cuda" and not torch.cuda.is_available():
-            raise ValueError("--device cuda requested but torch sees no CUDA device")
-        members = [MemberNetworks(self._init_networks(seed), spec, hp) for seed in self.seeds]
+        host_nets = [self._init_networks(seed) for seed in self.seeds]
+        with devices.on_host():
+            template = MemberNetworks(Networks(*(copy.deepcopy(m).to("meta") for m in host_nets[0])), spec, hp)
+        members = [MemberNetworks(Networks(*(devices.to_device(m, self.device) for m in nets)), spec, hp)
+                   for nets in host_nets]  # fmt: skip
         self.params, _ = stack_module_state(members)  # name -> (K, ...); targets without grad
         self.members = [alias_parameters(m, self.params, i).networks() for i, m in enumerate(members)]
         self.nets = self.members[0]
-        template = copy.deepcopy(members[0]).to("meta")
         # Reference mode solves its temperatures on the host between two graphs: no CUDA-graph capture.
         self.cuda_graphs = compile and self.device.type == "cuda" and not hp.reference
         if hp.reference:
@@ -260,16 +263,18 @@ class Learner:
             torch.as_tensor(ramu_ref.sample_weights(g, spec.samples), **dev).repeat(k, 1)
             for g in (spec.risk_reward, spec.risk_cost)
         )
-        self.generators = [torch.Generator(self.device).manual_seed(seed) for seed in self.seeds]
+        self.generators = [devices.generator(self.device, seed) for seed in self.seeds]
         self.metrics = MetricSums(METRICS, k, self.device)
 
     def _init_networks(self, seed: int) -> Networks:
-        """A single learner's networks for ``seed`` (targets start as copies, without gradients)."""
-        torch.manual_seed(seed)
+        """A single learner's networks for ``seed`` on the host, drawn from the CPU generator (targets
+        start as copies, without gradients); the caller moves them to the device."""
         obs_dim, action_dim, hidden, fidelity = self.obs_dim, self.action_dim, self.hp.hidden, self.hp.fidelity
-        policy = GaussianPolicy(obs_dim, action_dim, hidden, fidelity).to(self.device)
-        critics = Critics(obs_dim, action_dim, OBJECTIVES, hidden, fidelity).to(self.device)
-        nets = Networks(policy, copy.deepcopy(policy), critics, copy.deepcopy(critics))
+        with devices.on_host():
+            torch.manual_seed(seed)
+            policy = GaussianPolicy(obs_dim, action_dim, hidden, fidelity)
+            critics = Critics(obs_dim, action_dim, OBJECTIVES, hidden, fidelity)
+            nets = Networks(policy, copy.deepcopy(policy), critics, copy.deepcopy(critics))
         for target in (nets.target_policy, nets.target_critics):
             target.requires_grad_(False)
         return nets
@@ -354,9 +359,11 @@ class Learner:
     def slsqp_temperatures(self, e_step_q: torch.Tensor) -> torch.Tensor:
         """(K, 2) log temperatures solved per member and objective by ``mpo.slsqp_temperature``, each
         from its previous temperature: e_step_q (K, 2, N, B)."""
-        q = e_step_q.detach().cpu().numpy()
-        start = self.log_temperatures.exp().cpu().numpy().astype(np.float64)
-        eps = self.eps_temperatures.cpu().numpy().astype(np.float64)
+        # one device-to-host copy: the E-step values, then the warm starts and the KL bounds
+        flat = devices.host(torch.cat([e_step_q.detach().float().flatten(), self.log_temperatures.exp().flatten(),
+                                       self.eps_temperatures.flatten()]))  # fmt: skip
+        q = flat[: e_step_q.numel()].reshape(e_step_q.shape)
+        start, eps = (part.reshape(self.k, 2).astype(np.float64) for part in np.split(flat[e_step_q.numel() :], 2))
         solved = [[mpo.slsqp_temperature(q[k, i], eps[k, i], start[k, i]) for i in range(2)] for k in range(self.k)]
         return torch.tensor(solved, dtype=torch.float64).log().to(device=self.device, dtype=torch.float32)
 
@@ -373,7 +380,7 @@ class Learner:
         """Per member, whether all of its online parameters and duals are finite (one host sync)."""
         online = [p for g in self.optimizer.param_groups for p in g["params"]]
         finite = torch.stack([torch.isfinite(p.detach().flatten(1)).all(dim=1) for p in online]).all(dim=0)
-        return finite.tolist()
+        return devices.host(finite).tolist()
 
     def state_dict(self, member: int = 0) -> dict:
         """Member ``member``'s state in the single-run checkpoint format (copies, not views)."""

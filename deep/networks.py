@@ -22,6 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from deep import devices
 from deep.config import TWINS  # how Critics.values combines the twins
 from deep.targets import pessimistic
 
@@ -170,7 +171,7 @@ class NumpyMlp(NamedTuple):
 
 def to_numpy(params: MlpParams, member: int = 0) -> NumpyMlp:
     """Contiguous float32 numpy copies of one member (for the actor's ``numpy_forward``)."""
-    copy = lambda t: np.ascontiguousarray(t[member].detach().cpu().numpy(), dtype=np.float32).copy()  # noqa: E731
+    copy = lambda t: np.ascontiguousarray(devices.host(t[member]), dtype=np.float32).copy()  # noqa: E731
     flat = lambda t: copy(t).reshape(-1)  # noqa: E731
     return NumpyMlp(tuple((copy(w), flat(b)) for w, b in params.layers), flat(params.norm_weight),
                     flat(params.norm_bias), params.norm_eps)  # fmt: skip

@@ -22,7 +22,7 @@ from typing import NamedTuple
 import torch
 
 import ramu_ref
-from deep import crpo, mpo
+from deep import crpo, devices, mpo
 from deep.config import Hyperparameters, resolve_distortion
 from deep.networks import Critics, GaussianPolicy
 from deep.replay import Batch
@@ -106,7 +106,7 @@ def sample_noise(
     spec: TargetSpec, hp: Hyperparameters, obs_dim: int, action_dim: int, generator: torch.Generator
 ) -> Noise:
     """Draw the update's noise from ``generator`` (fixed order, so runs are reproducible)."""
-    n, b, device = spec.samples, hp.batch_size, generator.device
+    n, b, device = spec.samples, hp.batch_size, devices.generator_device(generator)
     factors = perturbation_factors(n, b, obs_dim, spec.eps, generator, device)
     next_action = torch.randn(n * b, action_dim, generator=generator, device=device)
     action = torch.randn(hp.action_samples, b, action_dim, generator=generator, device=device)

@@ -59,12 +59,15 @@ def test_max_difference_over_dicts():
 
 
 def test_a_step_that_raises_is_reported_as_fail_with_its_reason(capsys):
+    message = "CUDA error: device-side assert\nmore lines"
+
     def broken():
-        raise RuntimeError("CUDA error: device-side assert\nmore lines")
+        raise RuntimeError(message)
 
     (result,) = gpu_check.run_step("parity", broken)
     assert result.status == "FAIL" and result.detail.startswith("RuntimeError: CUDA error: device-side assert")
     assert "more lines" not in result.detail
+    assert "(at tests/test_gpu_check.py:" in result.detail and ": raise RuntimeError(message))" in result.detail
     assert "parity: FAIL RuntimeError" in capsys.readouterr().out
     (ok,) = gpu_check.run_step("sync", lambda: [gpu_check.Result("sync", "PASS", "fine")])
     assert ok.status == "PASS"
