@@ -18,7 +18,7 @@ LAYERS = (
     ("deep.envs", "deep.envs.params", "deep.envs.tasks", "deep.envs.env", "deep.board", "deep.io", "deep.seeding",
      "deep.normalizer", "deep.process", "deep.rundir", "deep.hardware"),
     ("deep.config",),
-    ("deep.targets", "deep.crpo", "deep.mpo", "deep.networks", "deep.replay", "deep.update", "deep.checkpoint",
+    ("deep.devices", "deep.targets", "deep.crpo", "deep.mpo", "deep.networks", "deep.replay", "deep.update", "deep.checkpoint",
      "deep.plots", "deep.study"),
     ("deep.learner", "deep.actor", "deep.curves"),
     ("deep.adversary",),
