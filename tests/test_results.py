@@ -33,9 +33,11 @@ SLICE = "cartpole_swingup__mpo__seed0"  # the regression slice: the cheapest alg
 BAND_SDS = 5
 
 
-COMMITTED = ("learning", "mpo-lr", "mpo-tau", "mpo-std", "robustness", "narrow")  # docs/results/<study>/, each from `ramu sweep <study>`
+COMMITTED = ("learning", "mpo-lr", "mpo-tau", "mpo-std", "robustness", "narrow", "fidelity")  # docs/results/<study>/, each from `ramu sweep <study>`
 # Sweeps still running, whose state is committed between sittings in study-state/<study>/ (docs/developing.md, "Long runs").
-IN_PROGRESS = ("fidelity", "width128")
+IN_PROGRESS = ("width128",)
+# Reports over several committed studies: docs/results/<folder> -> the studies it reads.
+COMPARISONS = {"fidelity/comparison": ("fidelity", "narrow")}
 STATE = RESULTS.parents[1] / "study-state"
 LONG_RUNS = RESULTS / "mpo-100k"  # single `ramu train` runs, one folder per seed (docs/results.md, "100k steps")
 
@@ -45,6 +47,13 @@ def test_committed_summary_is_the_report_of_the_committed_runs(tmp_path, name):
     report([RESULTS / name], tmp_path)
     for file in ("summary.md", "summary.csv", "analysis.md", "analysis.csv", "comparison.csv"):
         assert (tmp_path / file).read_text() == (RESULTS / name / file).read_text(), file
+
+
+@pytest.mark.parametrize("folder", COMPARISONS)
+def test_committed_comparison_is_the_report_of_the_committed_studies(tmp_path, folder):
+    report([RESULTS / name for name in COMPARISONS[folder]], tmp_path)
+    for file in ("summary.md", "summary.csv", "analysis.md", "analysis.csv", "comparison.csv"):
+        assert (tmp_path / file).read_text() == (RESULTS / folder / file).read_text(), file
 
 
 def assert_is_shipped_study(study_json: Path, study) -> None:
