@@ -35,7 +35,7 @@ BAND_SDS = 5
 
 COMMITTED = ("learning", "mpo-lr", "mpo-tau", "mpo-std", "robustness", "narrow", "fidelity", "width128")  # docs/results/<study>/, each from `ramu sweep <study>`
 # Sweeps still running, whose state is committed between sittings in study-state/<study>/ (docs/developing.md, "Long runs").
-IN_PROGRESS: tuple[str, ...] = ()
+IN_PROGRESS = ("robustness5",)
 # Reports over several committed studies: docs/results/<folder> -> the studies it reads.
 COMPARISONS = {"fidelity/comparison": ("fidelity", "narrow")}
 STATE = RESULTS.parents[1] / "study-state"
