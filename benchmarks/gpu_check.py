@@ -52,7 +52,15 @@ from deep.learner import Learner
 from deep.process import keep_freed_memory
 from deep.replay import ReplayBuffer
 from deep.train import Run, target_spec_of, train
-from deep.update import critic_phase, critic_targets, estep_phase, losses, policy_phase, sample_noise, target_spec
+from deep.update import (
+    critic_phase,
+    critic_targets,
+    estep_phase,
+    losses,
+    policy_phase,
+    sample_noise,
+    target_spec,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 

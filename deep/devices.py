@@ -38,6 +38,7 @@ import torch
 from torch.overrides import TorchFunctionMode
 
 from deep.config import FAKE_ACCELERATOR
+
 _active: list[object] = []  # the FakeTensorMode of the open fake_accelerator() context, if any
 _stand_ins: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # CPU generator -> the device it stands for
 
@@ -172,7 +173,7 @@ class HostCopy(RuntimeError):
 _guards: list[no_host_copies] = []
 
 
-class no_host_copies(TorchFunctionMode):  # noqa: N801: used as a context manager, like torch's own modes
+X
     """Inside: copying an accelerator tensor to the host (``.cpu()``, ``.numpy()``, ``.to`` or
     ``.copy_`` onto the CPU, ``.item()``, ``.tolist()``) raises HostCopy naming the op, the fake
     trace's stand-in for ``torch.cuda.set_sync_debug_mode("error")``. ``designed``: how many of the
