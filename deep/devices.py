@@ -173,7 +173,7 @@ class HostCopy(RuntimeError):
 _guards: list[no_host_copies] = []
 
 
-X
+class no_host_copies(TorchFunctionMode):  # lower case: a context manager, as torch's own modes
     """Inside: copying an accelerator tensor to the host (``.cpu()``, ``.numpy()``, ``.to`` or
     ``.copy_`` onto the CPU, ``.item()``, ``.tolist()``) raises HostCopy naming the op, the fake
     trace's stand-in for ``torch.cuda.set_sync_debug_mode("error")``. ``designed``: how many of the
