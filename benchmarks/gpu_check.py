@@ -4,7 +4,7 @@
 
 Steps, in order, each printing one result line (PASS / FAIL / n/a / a figure), then a summary table:
 (a) parity: one update's critic targets, solved log temperatures and critic / policy gradients on
-    the device against the same pure update (deep/update.py) on the CPU, from identical networks,
+    the device against the same pure update (deep/agent/update.py) on the CPU, from identical networks,
     batch and noise, in fp32 and in bf16 (bf16 against the CPU's bf16); on the CPU as the device it
     compares the CPU with itself through a copy of the networks.
 (b) no host sync per update: a few compiled (CUDA-graph) updates of the K = 5 learner, after its
@@ -15,7 +15,7 @@ Steps, in order, each printing one result line (PASS / FAIL / n/a / a figure), t
 (d) train / kill / resume / evaluate a tiny cartpole_swingup run on the device: the resumed run's
     final parameters against an uninterrupted run's, then 2 test environments x 1 episode.
 ``--fake-cuda`` runs instead, on any machine (CI does), the trace of the CUDA path on a data-less
-stand-in device (deep/devices.py): the pure update of every algorithm in fp32 and bf16 and both
+stand-in device (deep/agent/devices.py): the pure update of every algorithm in fp32 and bf16 and both
 learner modes, the stacked learner (K = 1, 5), replay sampling, the actor's hand-off and two blocks
 of ``Run``; it fails on a tensor of another device meeting a device tensor and on a host sync or copy
 inside an update (benchmarks/README.md, "The fake-CUDA trace").
@@ -43,16 +43,12 @@ import torch
 import torch.utils._pytree as pytree
 from learner import filled_buffer, make_learner, update, updates_per_second
 
-from deep import devices, hardware
-from deep.actor import Actor
-from deep.adversary import UPDATE_EVERY, Adversary
-from deep.config import FAKE_ACCELERATOR, FIDELITIES, EvalSettings, Hyperparameters, RunConfig
-from deep.evaluate import evaluate
-from deep.learner import Learner
-from deep.process import keep_freed_memory
-from deep.replay import ReplayBuffer
-from deep.train import Run, target_spec_of, train
-from deep.update import (
+from deep.agent import devices
+from deep.agent.actor import Actor
+from deep.agent.adversary import UPDATE_EVERY, Adversary
+from deep.agent.learner import Learner
+from deep.agent.replay import ReplayBuffer
+from deep.agent.update import (
     critic_phase,
     critic_targets,
     estep_phase,
@@ -61,6 +57,11 @@ from deep.update import (
     sample_noise,
     target_spec,
 )
+from deep.config import FAKE_ACCELERATOR, FIDELITIES, EvalSettings, Hyperparameters, RunConfig
+from deep.run import hardware
+from deep.run.evaluate import evaluate
+from deep.run.process import keep_freed_memory
+from deep.run.train import Run, target_spec_of, train
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -336,7 +337,7 @@ TORCH_DIR = str(Path(torch.__file__).parent)
 
 
 def origin(error: BaseException) -> str:
-    """Where ``error`` was raised outside torch and the trace's guard (deep/devices.py): "file:line:
+    """Where ``error`` was raised outside torch and the trace's guard (deep/agent/devices.py): "file:line:
     source" of the innermost such frame."""
     outside = lambda f: not f.filename.startswith(TORCH_DIR) and f.filename != devices.__file__  # noqa: E731
     frames = [f for f in traceback.extract_tb(error.__traceback__) if outside(f)]

@@ -32,12 +32,12 @@ import numpy as np
 import torch
 
 from deep import envs
-from deep.actor import Actor, Collector
+from deep.agent.actor import Actor, Collector
+from deep.agent.learner import Learner
+from deep.agent.replay import ReplayBuffer
+from deep.agent.update import target_spec
 from deep.config import FIDELITIES, PRECISIONS, TWINS, Hyperparameters
-from deep.learner import Learner
-from deep.process import keep_freed_memory
-from deep.replay import ReplayBuffer
-from deep.update import target_spec
+from deep.run.process import keep_freed_memory
 
 
 def filled_buffer(obs_dim: int, action_dim: int, device: torch.device, rows: int = 20_000) -> ReplayBuffer:

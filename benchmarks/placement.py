@@ -7,7 +7,7 @@ environment) so that the training dominates.
 
     python benchmarks/placement.py --runs 1 2 4 6 --updates 200
 
-Each sweep is a fresh ``python -m deep.sweep`` into a new directory; its placement line is printed.
+Each sweep is a fresh ``python -m deep.studies.sweep`` into a new directory; its placement line is printed.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from deep.process import usable_cpus
+from deep.run.process import usable_cpus
 
 STUDY = """name = "placement"
 tasks = ["cartpole_swingup"]
@@ -49,7 +49,7 @@ def placements(runs: int, cpus: int) -> dict[str, list[str]]:
 
 def timed_sweep(study: Path, out: Path, flags: list[str]) -> tuple[float, str]:
     start = time.perf_counter()
-    done = subprocess.run([sys.executable, "-m", "deep.sweep", str(study), "--out", str(out), "--no-progress", *flags],
+    done = subprocess.run([sys.executable, "-m", "deep.studies.sweep", str(study), "--out", str(out), "--no-progress", *flags],
                           capture_output=True, text=True)  # fmt: skip
     seconds = time.perf_counter() - start
     if done.returncode != 0:

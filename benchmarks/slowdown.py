@@ -4,7 +4,7 @@ Python objects tracked by the collector and collections per generation, glibc's 
 bytes in use and free, free chunks, arenas), Dynamo's compiled frames and graph breaks, torch's
 threads, and the seconds of a fixed reference workload (``Reference``: tells a slower machine from
 a slower run). blocks.csv beside it has the rates, the phases' seconds, page faults, RSS, gc time and steal
-(deep/train.py). ``--profile-blocks`` records py-spy profiles of those blocks' updates (collapsed
+(deep/run/train.py). ``--profile-blocks`` records py-spy profiles of those blocks' updates (collapsed
 stacks), so a late block can be compared with an early one.
 
     python benchmarks/slowdown.py --out /tmp/slow --algo mpo --steps 37000 --threads 2 --compile \
@@ -35,8 +35,8 @@ from pathlib import Path
 import torch
 
 from deep.config import TWINS, RunConfig
-from deep.process import keep_freed_memory
-from deep.train import compiled_frames, train
+from deep.run.process import keep_freed_memory
+from deep.run.train import compiled_frames, train
 
 DIAGNOSTIC_FIELDS = ("step", "time", "gc_objects", "gc_collections_0", "gc_collections_1", "gc_collections_2",
                      "heap_mb", "heap_in_use_mb", "heap_free_mb", "heap_free_chunks", "mmapped_mb", "arenas",

@@ -30,7 +30,7 @@ def one(args: argparse.Namespace) -> dict:
     """Train ``args.k`` seeds (stacked, or one after the other with --sequence) and report timings."""
     import torch
 
-    from deep.train import RunConfig, train
+    from deep.run.train import RunConfig, train
 
     torch.set_num_threads(args.threads)
     small = {"hidden": 32, "batch_size": 32, "action_samples": 4} if args.quick else {}
@@ -68,7 +68,7 @@ def buffer_rss_mb(task: str, transitions: int = 1_000_000) -> float:
     import torch
 
     from deep import envs
-    from deep.replay import ReplayBuffer
+    from deep.agent.replay import ReplayBuffer
 
     env = envs.make(task)
     before = current_rss_mb()

@@ -19,7 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-from deep.process import cpu_times
+from deep.run.process import cpu_times
 
 FIELDS = ("time", "pid", "cpu_s", "minflt", "majflt", "rss_mb", "threads", "voluntary_switches",
           "involuntary_switches", "machine_steal_share")  # fmt: skip

@@ -11,7 +11,7 @@ import dataclasses
 import sys
 from pathlib import Path
 
-from deep import curves, envs, report, rundir, sweep, video
+from deep import envs
 from deep.config import (
     ALGOS,
     FIDELITIES,
@@ -22,8 +22,11 @@ from deep.config import (
     EvalSettings,
     RunConfig,
 )
+from deep.figures import curves
 from deep.io import ERROR_FILE, atomic_csv
-from deep.process import default_threads, keep_freed_memory
+from deep.run import rundir, video
+from deep.run.process import default_threads, keep_freed_memory
+from deep.studies import report, sweep
 
 
 def _default(name: str) -> str:
@@ -208,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
         if hasattr(args, "func"):  # sweep, report
             return args.func(args)
         if args.command == "train":
-            from deep.train import train  # torch: imported only by the commands that train
+            from deep.run.train import train  # torch: imported only by the commands that train
 
             configs, run_dirs, resume = _train_config(args, parser)
             for config in configs:  # before the process settings and the thread message
@@ -228,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"ramu: {run_dirs[k]}: {why} (see {run_dirs[k] / ERROR_FILE})", file=sys.stderr)
                 return 1
         elif args.command == "crpo-estimate":
-            from deep.diagnose import FIELDS, estimate_by_age, format_rows
+            from deep.run.diagnose import FIELDS, estimate_by_age, format_rows
 
             rows, estimate, budget = estimate_by_age(args.run_dir, args.bucket, args.seed)
             print(format_rows(rows, estimate, budget))
@@ -237,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
                 atomic_csv(args.out, FIELDS, ([r[f] for f in FIELDS] for r in rows))
                 print(f"rows: {args.out}")
         else:
-            from deep.evaluate import evaluate
+            from deep.run.evaluate import evaluate
 
             low, high = args.range if args.range is not None else (None, None)
             settings = EvalSettings(args.episodes, args.grid, args.max_steps, args.deterministic, args.seed,

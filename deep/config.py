@@ -4,12 +4,13 @@ Pure data, importable without torch (``ramu report``, ``ramu plot``, ``ramu swee
 study parser read runs through this module). Every default lives here once: ``Hyperparameters``
 holds the paper's values (spec deep.md, paper Table 5), ``RunConfig`` takes its knobs' defaults from
 it, and the CLI's flags default to None so that a flag's absence is visible (deep/cli.py).
-Validation that needs torch (a CUDA device present) happens where the device is used (deep/learner.py).
+Validation that needs torch (a CUDA device present) happens where the device is used (deep/agent/learner.py).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import json
 import math
 from collections.abc import Sequence
@@ -17,7 +18,7 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import ramu_ref
-from deep import board, envs
+from deep import envs
 
 
 @dataclass(frozen=True)
@@ -48,11 +49,11 @@ ALGORITHMS = {
     "adv": Algorithm("safe", adversary=True),
 }
 ALGOS = tuple(ALGORITHMS)
-PRECISIONS = ("fp32", "bf16")  # compute dtype of the update's network passes (deep/update.py)
-# What a run may ask for: "auto" is bf16 where it is native, else fp32 (deep/hardware.py), resolved when
+PRECISIONS = ("fp32", "bf16")  # compute dtype of the update's network passes (deep/agent/update.py)
+# What a run may ask for: "auto" is bf16 where it is native, else fp32 (deep/run/hardware.py), resolved when
 # the run starts and recorded in its config.json.
 PRECISION_CHOICES = (*PRECISIONS, "auto")
-TWINS = ("pessimistic", "first")  # how the E-step combines the critic twins (deep/networks.py)
+TWINS = ("pessimistic", "first")  # how the E-step combines the critic twins (deep/agent/networks.py)
 # The learner around RAMU's math: "paper" (this project's reading of the paper) or "reference" (the
 # authors' published code, each of the differences in docs/deep.md, "Learner fidelity").
 FIDELITIES = ("paper", "reference")
@@ -62,7 +63,7 @@ RISK_WEIGHTINGS = ("sorted", "unsorted-2023")
 
 
 def discounted_budget(episode_budget: float, episode_length: int, gamma: float) -> float:
-    """CRPO's per-step budget d = (B / T) / (1 - gamma) (deep/crpo.py): 10 for B = 100, T = 1000,
+    """CRPO's per-step budget d = (B / T) / (1 - gamma) (deep/agent/crpo.py): 10 for B = 100, T = 1000,
     gamma = 0.99. Here, torch-free, because ``ramu report`` prints it beside the logged estimates."""
     return (episode_budget / episode_length) / (1.0 - gamma)
 
@@ -120,13 +121,13 @@ class Hyperparameters:
 
 PAPER = Hyperparameters()
 # The authors' code's values where they differ from PAPER's (robust_safe_rl at commit 2d742f5; the
-# table in docs/deep.md, "Learner fidelity"; their networks' facts are deep/networks.py's STYLES).
+# table in docs/deep.md, "Learner fidelity"; their networks' facts are deep/agent/networks.py's STYLES).
 # Their duals and temperatures are softplus-raw variables initialised to soft_value(x) = log(expm1(x))
 # for x < 100, else x.
 REFERENCE = {
     "fidelity": "reference",
     "init_temperature": 10.0,
-    "adam_eps": 1e-7,  # Keras Adam's default, added outside the bias correction (deep/learner.py)
+    "adam_eps": 1e-7,  # Keras Adam's default, added outside the bias correction (deep/agent/learner.py)
     "grad_clip_eps": 0.0,  # tf.clip_by_global_norm
     "init_log_alpha_mean": math.log(math.expm1(10.0)),
     "init_log_alpha_std": 100.0,
@@ -209,7 +210,7 @@ class RunConfig:
     tau: float = PAPER.tau  # Polyak rate of every target network
     init_log_alpha_std: float = PAPER.init_log_alpha_std  # softplus-raw initial covariance-KL multiplier
     episode_steps: int = envs.EPISODE_STEPS  # truncate episodes earlier (time limit, not terminal)
-    tensorboard: bool = False  # also write the CSV logs as TensorBoard events (deep/board.py)
+    tensorboard: bool = False  # also write the CSV logs as TensorBoard events (deep/run/board.py)
 
     def __post_init__(self) -> None:
         for name in ("risk_reward", "risk_cost"):
@@ -248,8 +249,8 @@ class RunConfig:
             raise ValueError(f"--seed must be >= 0, got {self.seed}")
         if self.episode_steps > envs.EPISODE_STEPS:
             raise ValueError(f"--episode-steps must be <= {envs.EPISODE_STEPS}, got {self.episode_steps}")
-        if self.tensorboard and not board.available():
-            raise ValueError(f"--tensorboard needs the tensorboard package: {board.INSTALL_HINT}")
+        if self.tensorboard and not tensorboard_available():
+            raise ValueError(f"--tensorboard needs the tensorboard package: {TENSORBOARD_HINT}")
         if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
             raise ValueError(f"--learning-rate must be a finite number > 0, got {self.learning_rate}")
         if not (math.isfinite(self.tau) and 0.0 < self.tau <= 1.0):
@@ -262,7 +263,7 @@ class RunConfig:
             raise ValueError(f"--threads must be >= 1, got {self.threads}")
         if self.safety_coeff is not None and not 0.0 <= self.safety_coeff <= 1.0:
             raise ValueError(f"--safety-coeff must lie in [0, 1], got {self.safety_coeff}")
-        # FAKE_ACCELERATOR: the data-less stand-in for CUDA that traces the GPU path (deep/devices.py)
+        # FAKE_ACCELERATOR: the data-less stand-in for CUDA that traces the GPU path (deep/agent/devices.py)
         if self.device not in ("cpu", "cuda", FAKE_ACCELERATOR) and not (
             self.device.startswith("cuda:") and self.device[5:].isdigit()
         ):
@@ -328,7 +329,15 @@ class RunConfig:
 
 
 # What each annotated type admits: an int is a float too, a bool is neither (True would train as seed 1).
-FAKE_ACCELERATOR = "fakecuda"  # deep/devices.py: the fake accelerator's device type
+TENSORBOARD_HINT = "pip install 'ramu[tensorboard]'"
+
+
+def tensorboard_available() -> bool:
+    """Whether the tensorboard package (needed by torch.utils.tensorboard, deep/run/board.py) is installed."""
+    return importlib.util.find_spec("tensorboard") is not None
+
+
+FAKE_ACCELERATOR = "fakecuda"  # deep/agent/devices.py: the fake accelerator's device type
 _FIELD_TYPES = {"int": (int,), "float": (int, float), "bool": (bool,), "str": (str,)}
 
 
@@ -370,7 +379,7 @@ class EvalSettings:
     """episodes per test environment, grid size, episode length cap, deterministic (mean) actions, the
     episodes' seed, and what is perturbed: ``parameter`` (None: the task's test parameter) over
     [``low``, ``high``] (None: the task's test range; required for any other parameter). The values
-    a task allows are checked against the task by ``deep.evaluate.test_perturbation``."""
+    a task allows are checked against the task by ``deep.run.evaluate.test_perturbation``."""
 
     episodes: int = 10
     grid: int = envs.GRID_SIZE

@@ -1,5 +1,5 @@
 """Files at the edges: atomic writes, append-only CSV logs that a resumed run can truncate (no torch:
-the torch files are deep/checkpoint.py)."""
+the torch files are deep/run/checkpoint.py)."""
 
 from __future__ import annotations
 

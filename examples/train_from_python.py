@@ -19,9 +19,9 @@ import numpy as np
 
 import ramu_ref
 from deep.config import EvalSettings, RunConfig, register_distortion
-from deep.evaluate import evaluate
-from deep.report import read_evaluation
-from deep.train import train
+from deep.run.evaluate import evaluate
+from deep.run.train import train
+from deep.studies.report import read_evaluation
 
 # A concave distortion (a coherent risk measure): ramu_ref checks g(0) = 0, g(1) = 1, monotonicity and
 # concavity on a grid, and RunConfig refuses a non-concave g for RAMU's risk, as the tabular side does.

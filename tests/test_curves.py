@@ -13,10 +13,10 @@ from test_deep_train import ContextualBandit
 from test_report import make_sweep
 
 from deep.cli import main
-from deep.curves import TRAINING_PLOT, TrainingPlot, curve, read_training, trailing_mean
-from deep.plots import group_sizes, mean_and_half_se, parameter_label, plot_evaluation, shading_note
-from deep.report import group_variants, load_results, report, training_curves
-from deep.train import RunConfig, train
+from deep.figures.curves import TRAINING_PLOT, TrainingPlot, curve, read_training, trailing_mean
+from deep.figures.plots import group_sizes, mean_and_half_se, parameter_label, plot_evaluation, shading_note
+from deep.run.train import RunConfig, train
+from deep.studies.report import group_variants, load_results, report, training_curves
 
 PNG = b"\x89PNG\r\n\x1a\n"
 # One-step bandit episodes: every environment step ends an episode, so 300 steps log 300 episodes.
@@ -183,10 +183,10 @@ def test_shading_note_says_over_what_and_how_many():
 
 
 def test_evaluation_figure_labels_budget_nominal_and_shading(tmp_path, monkeypatch):
-    import deep.plots
+    import deep.figures.plots
 
     drawn = []
-    monkeypatch.setattr(deep.plots.plt, "close", drawn.append)
+    monkeypatch.setattr(deep.figures.plots.plt, "close", drawn.append)
     rows = [("pole_length", v, k, 10.0 * k, 5.0 * k, 1000) for v in (0.75, 1.0, 1.25) for k in range(4)]
     plot_evaluation({"safe": rows}, tmp_path / "e.png", "pole_length", 1.0, 100.0)
     (fig,) = drawn

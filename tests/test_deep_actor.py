@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from deep.actor import Actor
-from deep.networks import EnsembleMLP, GaussianPolicy, mlp_forward, numpy_forward, single, to_numpy
-from deep.replay import ReplayBuffer
+from deep.agent.actor import Actor
+from deep.agent.networks import EnsembleMLP, GaussianPolicy, mlp_forward, numpy_forward, single, to_numpy
+from deep.agent.replay import ReplayBuffer
 
 
 def test_actor_matches_the_policy_module():

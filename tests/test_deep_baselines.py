@@ -15,16 +15,16 @@ import torch
 from test_deep_train import Killed, final_parameters, rows_without_machine_columns
 
 from deep import envs
-from deep.actor import Actor, Collector
-from deep.adversary import Adversary, MixedActor, adversary_losses
+from deep.agent.actor import Actor, Collector
+from deep.agent.adversary import Adversary, MixedActor, adversary_losses
+from deep.agent.learner import Learner
+from deep.agent.networks import Critics
+from deep.agent.replay import Batch
+from deep.agent.update import Noise, losses, target_spec
 from deep.cli import main
 from deep.config import Hyperparameters
-from deep.evaluate import load_actor
-from deep.learner import Learner
-from deep.networks import Critics
-from deep.replay import Batch
-from deep.train import Run, RunConfig, target_spec_of, train
-from deep.update import Noise, losses, target_spec
+from deep.run.evaluate import load_actor
+from deep.run.train import Run, RunConfig, target_spec_of, train
 
 TINY = {"hidden": 16, "batch_size": 16, "action_samples": 4, "threads": 1}
 
@@ -199,7 +199,7 @@ def test_dr_training_env_draws_inside_registry_range_and_varies(algo, task, tmp_
 
 
 def test_dr_evaluation_uses_fixed_test_environments(tmp_path, monkeypatch):
-    from deep import evaluate as evaluate_module
+    from deep.run import evaluate as evaluate_module
 
     config = RunConfig("cartpole_swingup", algo="dr", steps=20, initial_steps=20, block=20, episode_steps=10,
                        checkpoint_every=20, **TINY)  # fmt: skip
@@ -287,7 +287,7 @@ def test_adv_evaluation_loads_only_the_agent(tmp_path):
 @pytest.mark.parametrize("algo", ["dr", "dr-ood", "adv"])
 def test_cli_accepts_baselines(algo, tmp_path, monkeypatch):
     seen = {}
-    monkeypatch.setattr("deep.train.train",
+    monkeypatch.setattr("deep.run.train.train",
                         lambda configs, run_dirs, **kw: seen.setdefault("config", configs[0]) and SimpleNamespace(failures={}))
     assert main(["train", "walker_walk", "--algo", algo, "--out", str(tmp_path / "run"), "--no-progress"]) == 0
     assert seen["config"].algo == algo

@@ -6,9 +6,9 @@ import pytest
 import torch
 from test_deep_helpers import OBS_DIM, random_batch, small_hp, small_learner
 
-from deep import crpo
+from deep.agent import crpo
+from deep.agent.update import METRICS, losses, sample_noise
 from deep.config import discounted_budget
-from deep.update import METRICS, losses, sample_noise
 
 
 def test_discounted_budget():

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import torch
 
+from deep.agent.learner import Learner
+from deep.agent.replay import Batch
+from deep.agent.update import target_spec
 from deep.config import Hyperparameters
-from deep.learner import Learner
-from deep.replay import Batch
-from deep.update import target_spec
 
 OBS_DIM, ACTION_DIM = 3, 2
 

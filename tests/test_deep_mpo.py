@@ -10,9 +10,9 @@ import torch
 from scipy.optimize import minimize_scalar
 from scipy.special import logsumexp
 
-from deep import mpo
+from deep.agent import mpo
+from deep.agent.networks import GaussianPolicy
 from deep.config import Hyperparameters
-from deep.networks import GaussianPolicy
 
 
 def dual(eta: float, q: np.ndarray, eps: float) -> float:

@@ -15,13 +15,13 @@ import torch
 import torch.nn.functional as F
 from test_deep_helpers import ACTION_DIM, OBS_DIM, random_batch, small_hp, small_learner
 
-from deep import mpo
-from deep.adversary import Adversary, adversary_losses
+from deep.agent import mpo
+from deep.agent.adversary import Adversary, adversary_losses
+from deep.agent.learner import Learner
+from deep.agent.networks import Critics, tanh
+from deep.agent.update import critic_targets, estep_values, losses, normalize, sample_noise, target_spec
 from deep.config import Hyperparameters
-from deep.learner import Learner
-from deep.networks import Critics, tanh
-from deep.train import RunConfig, train
-from deep.update import critic_targets, estep_values, losses, normalize, sample_noise, target_spec
+from deep.run.train import RunConfig, train
 
 
 def reference_q(critics: Critics, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:

@@ -35,13 +35,13 @@ import torch
 from test_deep_helpers import ACTION_DIM, CONVERGED_SOLVE, OBS_DIM, small_hp
 from test_deep_train import ContextualBandit, Killed, rows_without_machine_columns
 
+from deep.agent.learner import Learner
+from deep.agent.replay import ReplayBuffer
+from deep.agent.update import target_spec
 from deep.cli import main, seed_list
-from deep.learner import Learner
-from deep.replay import ReplayBuffer
-from deep.study import RunSpec, parse_study
-from deep.sweep import EachRun, execute_group, pack, sweep
-from deep.train import RunConfig, train
-from deep.update import target_spec
+from deep.run.train import RunConfig, train
+from deep.studies.study import RunSpec, parse_study
+from deep.studies.sweep import EachRun, execute_group, pack, sweep
 
 RTOL, ATOL = 1e-5, 1e-6  # measured: one update differs by <= ~0.03 of this (module docstring)
 
@@ -123,7 +123,7 @@ def test_stacked_member_k_is_the_single_learner_with_seed_k(algo, fidelity):
 
 def test_policy_gradient_is_clipped_per_member():
     """One member's huge policy gradient must not shrink another member's step (per-seed clipping)."""
-    from deep.learner import clip_grad_norms_
+    from deep.agent.learner import clip_grad_norms_
 
     grads = [torch.tensor([[3.0, 4.0], [0.03, 0.04]]), torch.tensor([[[0.0]], [[0.0]]])]
     norms = clip_grad_norms_(grads, max_norm=0.5)
@@ -310,14 +310,14 @@ def test_real_sweep_packs_seeds_into_one_process(tmp_path):
         run_dir = tmp_path / "runs" / s.run_id
         assert json.loads((run_dir / "config.json").read_text())["stacked_seeds"] == [0, 1]
         assert (run_dir / "eval" / "evaluation.csv").exists() and not (run_dir / "checkpoint.pt").exists()
-    from deep.report import report
+    from deep.studies.report import report
 
     written = report([tmp_path])  # the report reads a packed sweep unchanged
     assert written["runs"] == 2 and (tmp_path / "report" / "summary.md").exists()
 
 
 def test_seeds_per_process_from_the_study_and_the_flag(tmp_path, capsys):
-    from deep.sweep import main as sweep_main
+    from deep.studies.sweep import main as sweep_main
 
     study = tmp_path / "s.toml"
     study.write_text('tasks = ["cartpole_swingup"]\nalgos = ["safe"]\nseeds = 2\nsteps = 10\n'
@@ -325,7 +325,7 @@ def test_seeds_per_process_from_the_study_and_the_flag(tmp_path, capsys):
     assert parse_study({"tasks": ["cartpole_swingup"], "algos": ["safe"]}).resources.seeds_per_process == 1
     import argparse
 
-    from deep.sweep import add_arguments, study_from_args
+    from deep.studies.sweep import add_arguments, study_from_args
 
     parser = argparse.ArgumentParser()
     add_arguments(parser)

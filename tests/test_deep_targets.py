@@ -8,8 +8,8 @@ import torch
 from scipy.stats import norm
 from test_deep_helpers import OBS_DIM, random_batch, small_hp, small_learner
 
-from deep.targets import perturbation_factors, perturbed_next_states
-from deep.update import Noise, critic_targets, sample_noise
+from deep.agent.targets import perturbation_factors, perturbed_next_states
+from deep.agent.update import Noise, critic_targets, sample_noise
 
 GAMMA = 0.99
 

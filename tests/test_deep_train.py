@@ -16,7 +16,7 @@ import torch
 from deep import cli
 from deep.cli import main
 from deep.config import EvalSettings, Hyperparameters
-from deep.train import MACHINE_FIELDS, Run, RunConfig, train
+from deep.run.train import MACHINE_FIELDS, Run, RunConfig, train
 
 
 class ContextualBandit(gym.Env):
@@ -91,7 +91,7 @@ def final_parameters(run) -> dict[str, torch.Tensor]:
 
 
 def rows_without_machine_columns(path):
-    """A log's rows without the columns that measure the machine (deep.train.MACHINE_FIELDS)."""
+    """A log's rows without the columns that measure the machine (deep.run.train.MACHINE_FIELDS)."""
     with open(path) as f:
         return [{k: v for k, v in r.items() if k not in MACHINE_FIELDS} for r in csv.DictReader(f)]
 
@@ -316,8 +316,8 @@ def test_compiled_update_equals_the_eager_update(estep_critic):
     """
     from test_deep_helpers import random_batch, small_hp
 
-    from deep.learner import Learner
-    from deep.update import target_spec
+    from deep.agent.learner import Learner
+    from deep.agent.update import target_spec
 
     hp = small_hp(estep_critic=estep_critic, temperature_iterations=40)
     learners = [Learner(3, 2, target_spec("ramu"), hp, "cpu", seeds=0, compile=c) for c in (False, True)]
@@ -354,7 +354,7 @@ def test_train_flags_reach_the_config(tmp_path, monkeypatch, flags, field, value
         seen["config"] = configs[0]
         return SimpleNamespace(failures={})
 
-    monkeypatch.setattr("deep.train.train", fake_train)
+    monkeypatch.setattr("deep.run.train.train", fake_train)
     assert main(["train", "cartpole_swingup", *flags, "--out", str(tmp_path / "a"), "--no-progress"]) == 0
     assert getattr(seen.pop("config"), field) == value
     assert main(["train", "cartpole_swingup", "--out", str(tmp_path / "b"), "--no-progress"]) == 0
@@ -362,8 +362,8 @@ def test_train_flags_reach_the_config(tmp_path, monkeypatch, flags, field, value
 
 
 def test_learning_rate_reaches_the_policy_and_critic_optimizers():
-    from deep.learner import Learner
-    from deep.update import target_spec
+    from deep.agent.learner import Learner
+    from deep.agent.update import target_spec
 
     hp = RunConfig("cartpole_swingup", algo="mpo", hidden=16, learning_rate=3e-4).hyperparameters()
     learner = Learner(3, 1, target_spec("mpo"), hp, "cpu", seeds=0)
@@ -374,9 +374,9 @@ def test_learning_rate_reaches_the_policy_and_critic_optimizers():
 def test_tau_and_initial_covariance_multiplier_reach_the_learner():
     """--tau sets the Polyak rate: after one update every target moved by exactly tau of the gap
     to its updated online network; --init-log-alpha-std sets the covariance-KL multiplier's raw start."""
-    from deep.learner import Learner
-    from deep.replay import Batch
-    from deep.update import target_spec
+    from deep.agent.learner import Learner
+    from deep.agent.replay import Batch
+    from deep.agent.update import target_spec
 
     hp = RunConfig("cartpole_swingup", algo="mpo", hidden=16, tau=0.25, init_log_alpha_std=2.0).hyperparameters()
     learner = Learner(3, 1, target_spec("mpo"), hp, "cpu", seeds=0)

@@ -1,5 +1,5 @@
 """``ramu crpo-estimate``: CRPO's estimate of a checkpoint split by when each replay state was stored
-(deep/diagnose.py). Checked against the replay buffer's own writes, the run's episode log and critics
+(deep/run/diagnose.py). Checked against the replay buffer's own writes, the run's episode log and critics
 set to a known value."""
 
 from __future__ import annotations
@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 import torch
 
+from deep.agent.replay import ReplayBuffer
 from deep.cli import main
-from deep.curves import read_training
-from deep.diagnose import bucket_rows, buffer_steps, estimate_by_age
-from deep.replay import ReplayBuffer
-from deep.train import RunConfig, train
+from deep.figures.curves import read_training
+from deep.run.diagnose import bucket_rows, buffer_steps, estimate_by_age
+from deep.run.train import RunConfig, train
 
 EPISODE = 50
 # Tight constraint (|x| >= 0.02 m), so the early random steps violate; the ring wraps (150 < 200 steps).

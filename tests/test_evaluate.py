@@ -1,4 +1,4 @@
-"""``ramu evaluate`` and ``deep.evaluate.evaluate`` on any perturbation parameter of the task and any
+"""``ramu evaluate`` and ``deep.run.evaluate.evaluate`` on any perturbation parameter of the task and any
 range: the environments built, the rows and the recorded protocol, and the refusals."""
 
 from __future__ import annotations
@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from deep import envs
-from deep import evaluate as ev
 from deep.cli import main
 from deep.config import EvalSettings, RunConfig
-from deep.train import train
+from deep.run import evaluate as ev
+from deep.run.train import train
 
 TINY = dict(hidden=32, batch_size=32, action_samples=8)
 
@@ -120,7 +120,7 @@ def test_cli_refuses_another_parameter_without_a_range(run_dir, capsys):
 
 
 def test_a_study_can_evaluate_on_another_range():
-    from deep.study import parse_study
+    from deep.studies.study import parse_study
 
     study = parse_study({"tasks": ["cartpole_swingup"], "algos": ["safe"], "steps": 100,
                          "evaluate": {"low": 0.5, "high": 1.5, "parameter": "pole_length"}})  # fmt: skip

@@ -15,10 +15,10 @@ from test_deep_targets import explicit_targets
 
 import ramu_ref
 from deep import config as config_module
+from deep.agent.update import critic_targets, sample_noise
 from deep.config import EvalSettings, RunConfig, register_distortion
-from deep.evaluate import evaluate
-from deep.train import train
-from deep.update import critic_targets, sample_noise
+from deep.run.evaluate import evaluate
+from deep.run.train import train
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(steps=200, initial_steps=100, block=50, checkpoint_every=50, episode_steps=50, hidden=16, batch_size=8,

@@ -1,4 +1,4 @@
-"""The fake accelerator (deep/devices.py) and ``benchmarks/gpu_check.py --fake-cuda``: the CUDA path
+"""The fake accelerator (deep/agent/devices.py) and ``benchmarks/gpu_check.py --fake-cuda``: the CUDA path
 traced on data-less tensors of a device apart from the CPU. Each check runs in a fresh interpreter:
 registering the fake backend renames torch's PrivateUse1 backend for the rest of a process."""
 
@@ -28,7 +28,7 @@ def test_the_fake_device_is_a_device_apart_whose_data_dependent_ops_raise(tmp_pa
     result = isolated(
         """
         import torch
-        from deep import devices
+        from deep.agent import devices
         from torch._subclasses.fake_tensor import DataDependentOutputException
         print("available outside:", devices.available("fakecuda"))
         with devices.fake_accelerator() as dev:
@@ -82,8 +82,8 @@ def test_a_cuda_learner_refuses_to_start_without_a_device_and_the_fake_one_outsi
     result = isolated(
         """
         from deep.config import Hyperparameters
-        from deep.learner import Learner
-        from deep.update import target_spec
+        from deep.agent.learner import Learner
+        from deep.agent.update import target_spec
         for device in ("cuda", "fakecuda"):
             try:
                 Learner(5, 1, target_spec("safe"), Hyperparameters(hidden=8), device, seeds=0)
@@ -113,15 +113,15 @@ def test_a_planted_device_mismatch_or_host_sync_in_the_update_fails_the_trace_na
 ):  # fmt: skip
     files = {"plant.py": f"""
         import torch
-        import deep.update
+        import deep.agent.update
 
-        original = deep.update.perturbed_next_states
+        original = deep.agent.update.perturbed_next_states
 
         def planted(*args, **kwargs):
             out = original(*args, **kwargs)
             return {plant}
 
-        deep.update.perturbed_next_states = planted
+        deep.agent.update.perturbed_next_states = planted
         """}
     result = isolated(
         """

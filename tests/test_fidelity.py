@@ -14,11 +14,10 @@ from scipy.optimize import brentq
 from scipy.special import expit, xlogy
 from test_deep_helpers import ACTION_DIM, OBS_DIM, random_batch, small_hp
 
-from deep import mpo, update
-from deep.actor import Collector, rewards_to_go
-from deep.config import RunConfig
-from deep.learner import KerasAdam, Learner, clip_grad_norms_
-from deep.networks import (
+from deep.agent import mpo, update
+from deep.agent.actor import Collector, rewards_to_go
+from deep.agent.learner import KerasAdam, Learner, clip_grad_norms_
+from deep.agent.networks import (
     STYLES,
     Critics,
     GaussianPolicy,
@@ -28,8 +27,9 @@ from deep.networks import (
     numpy_std,
     to_numpy,
 )
-from deep.normalizer import RunningMeanStd
-from deep.update import target_spec
+from deep.agent.normalizer import RunningMeanStd
+from deep.agent.update import target_spec
+from deep.config import RunConfig
 
 
 def reference_hp(**overrides):
@@ -232,7 +232,7 @@ def test_collector_hands_out_each_finished_episodes_rewards_to_go(tmp_path):
     """Blocks that cut episodes: every row of an episode finished in a block gets its forward sum,
     rows of the previous block included; rows of an unfinished episode wait for its end."""
     from deep import envs
-    from deep.actor import Actor
+    from deep.agent.actor import Actor
 
     env = envs.make("cartpole_swingup")
     policy = GaussianPolicy(env.observation_space.shape[0], env.action_space.shape[0], 16)
@@ -358,8 +358,8 @@ def test_runs_recorded_before_the_options_load_as_paper_and_sorted(tmp_path):
 def test_a_reference_runs_policy_is_evaluated_with_its_own_networks(tmp_path):
     """``ramu evaluate``'s actor rebuilds the run's policy in its mode: the reference epsilon and std
     head, so its mean action and std are the trained network's (a paper-mode rebuild would differ)."""
-    from deep.evaluate import load_actor
-    from deep.train import train
+    from deep.run.evaluate import load_actor
+    from deep.run.train import train
 
     config = RunConfig("cartpole_swingup", algo="safe", steps=300, initial_steps=200, block=100,
                        checkpoint_every=100, episode_steps=100, hidden=16, batch_size=16, action_samples=4,

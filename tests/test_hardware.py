@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from deep import hardware
+from deep.run import hardware
 
 SKYLAKE = """processor\t: 0
 cpu family\t: 6

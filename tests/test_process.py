@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from deep import process
+from deep.run import process
 
 
 @pytest.mark.parametrize("usable, busy, threads", [(2, 0.0, 2), (2, 0.9, 1), (2, 1.2, 1), (2, 2.0, 1),

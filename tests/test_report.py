@@ -8,8 +8,8 @@ import json
 import pytest
 
 from deep.config import RunConfig
-from deep.evaluate import RESULT_FIELDS
-from deep.report import (
+from deep.run.evaluate import RESULT_FIELDS
+from deep.studies.report import (
     RunResult,
     Summary,
     baseline_variant,
@@ -28,8 +28,8 @@ from deep.report import (
     training_curves,
     update_blocks,
 )
-from deep.study import parse_study
-from deep.sweep import EachRun, sweep
+from deep.studies.study import parse_study
+from deep.studies.sweep import EachRun, sweep
 
 TASK = "cartpole_swingup"  # test parameter pole_length; three test environments below
 # Hand-written evaluation episodes: (algo, seed) -> value -> [(total reward, total cost), ...]
@@ -347,7 +347,7 @@ def test_crpo_rows_are_the_update_blocks_and_mpo_has_no_crpo_curve(tmp_path):
 def test_an_algorithm_has_one_colour_and_place_in_every_figure(tmp_path, monkeypatch):
     """Figure 4 and the CRPO and learning-curve figures draw Safe RL and RAMU in the same colours and
     legend order; variants of one algorithm get distinct colours."""
-    import deep.report as report_module
+    import deep.studies.report as report_module
 
     study = {"tasks": [TASK], "algos": ["ramu", "safe"], "seeds": [0, 1], "steps": 10}
     make_sweep(tmp_path, study, lambda spec: (EPISODES[(spec.algo, spec.seed)], [(1.0, 0.0)]))

@@ -15,13 +15,13 @@ import numpy as np
 import pytest
 
 from deep import envs
-from deep.checkpoint import load_checkpoint
 from deep.config import EvalSettings
-from deep.curves import read_training
-from deep.report import load_results, read_evaluation, report
-from deep.study import load_study
-from deep.sweep import study_record, sweep
-from deep.train import RunConfig, check_checkpoint
+from deep.figures.curves import read_training
+from deep.run.checkpoint import load_checkpoint
+from deep.run.train import RunConfig, check_checkpoint
+from deep.studies.report import load_results, read_evaluation, report
+from deep.studies.study import load_study
+from deep.studies.sweep import study_record, sweep
 
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"  # one sweep directory per study
 SLICE = "cartpole_swingup__mpo__seed0"  # the regression slice: the cheapest algorithm, one seed

@@ -17,11 +17,12 @@ from pathlib import Path
 import pytest
 import torch
 
-from deep import io, rundir
+from deep import io
 from deep.cli import main
 from deep.config import RunConfig
-from deep.study import parse_study, tomllib
-from deep.train import MACHINE_FIELDS
+from deep.run import rundir
+from deep.run.train import MACHINE_FIELDS
+from deep.studies.study import parse_study, tomllib
 
 TINY = ["--steps", "200", "--episode-steps", "50", "--initial-steps", "100", "--block", "50", "--checkpoint-every",
         "50", "--buffer-size", "200", "--hidden", "8", "--batch-size", "8", "--action-samples", "2", "--threads", "1",
@@ -67,7 +68,7 @@ def test_every_finished_run_ends_with_a_checkpoint_at_its_last_step(run):
 
 def hold_lock(directory: Path) -> subprocess.Popen:
     """Another process holding the write lock of ``directory`` until killed."""
-    code = ("import sys, time\nfrom deep import rundir\nwith rundir.exclusive([sys.argv[1]], 'test holder'):\n"
+    code = ("import sys, time\nfrom deep.run import rundir\nwith rundir.exclusive([sys.argv[1]], 'test holder'):\n"
             "    print('locked', flush=True)\n    time.sleep(300)\n")  # fmt: skip
     holder = subprocess.Popen([sys.executable, "-c", code, str(directory)], stdout=subprocess.PIPE, text=True)
     assert holder.stdout.readline().strip() == "locked"
@@ -239,7 +240,7 @@ def test_a_sweep_killed_at_random_moments_ends_as_an_uninterrupted_one(tmp_path)
         "hidden = 8\nbatch_size = 8\naction_samples = 2\n[evaluate]\nepisodes = 1\ngrid = 2\nmax_steps = 20\n"
         "[resources]\nnum_cpus = 1\n"  # fixed threads: the placement rule would follow the machine's load
     )
-    command = lambda out: [sys.executable, "-m", "deep.sweep", str(study), "--out", str(out), "--no-progress"]  # noqa: E731
+    command = lambda out: [sys.executable, "-m", "deep.studies.sweep", str(study), "--out", str(out), "--no-progress"]  # noqa: E731
     start = time.monotonic()
     subprocess.run(command(tmp_path / "clean"), check=True, capture_output=True, timeout=600)
     whole = time.monotonic() - start  # kill windows scale with this machine's speed

@@ -1,10 +1,11 @@
-"""The package's shape: an import graph without cycles or upward arrows, and the commands that only read
-results starting without torch. Anyone can rerun the graph check: ``python -m pytest tests/test_structure.py``."""
+"""The package's shape: deep/'s parts import one way (root < agent, figures < run < studies < cli: RANKS),
+the import graph has no cycle, and the commands that only read results start without torch. Anyone can rerun the graph check: ``python -m pytest tests/test_structure.py``."""
 
 from __future__ import annotations
 
 import ast
 import graphlib
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -13,29 +14,31 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results"
-# Lower layers first; a module imports only from its own layer or below (no upward arrow).
-LAYERS = (
-    ("deep.envs", "deep.envs.params", "deep.envs.tasks", "deep.envs.env", "deep.board", "deep.io", "deep.seeding",
-     "deep.normalizer", "deep.process", "deep.rundir", "deep.hardware"),
-    ("deep.config",),
-    ("deep.devices", "deep.targets", "deep.crpo", "deep.mpo", "deep.networks", "deep.replay", "deep.update", "deep.checkpoint",
-     "deep.plots", "deep.study"),
-    ("deep.learner", "deep.actor", "deep.curves"),
-    ("deep.adversary",),
-    ("deep.train",),
-    ("deep.evaluate", "deep.video", "deep.diagnose"),
-    ("deep.sweep", "deep.report"),
-    ("deep.cli", "deep.__main__"),
-)  # fmt: skip
+# The declared order of deep/'s parts (deep/__init__.py): a module imports only from its own part or
+# from a part of a lower rank; parts of the same rank (agent, figures) do not import each other.
+RANKS = {
+    "deep.io": 0, "deep.seeding": 0, "deep.envs": 0,  # the root's modules that all parts use
+    "deep.config": 1,
+    "deep.agent": 2, "deep.figures": 2,  # the learner's math and acting; plots and learning curves
+    "deep.run": 3,  # one run: training, checkpoints, evaluation, video, diagnosis
+    "deep.studies": 4,  # studies, sweeps, reports
+    "deep.cli": 5, "deep.__main__": 6, "deep": 6,  # the entry: the CLI, and `python -m deep` above it
+}  # fmt: skip
 
 
-def module_name(path: Path) -> str:
-    parts = path.relative_to(ROOT).with_suffix("").parts
+def part(module: str) -> str | None:
+    """The part of deep/ that ``module`` belongs to: the longest RANKS key that is it or its package."""
+    keys = [k for k in RANKS if module == k or module.startswith(k + ".")]
+    return max(keys, key=len) if keys else None
+
+
+def module_name(path: Path, root: Path = ROOT) -> str:
+    parts = path.relative_to(root).with_suffix("").parts
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
-def deep_imports(path: Path) -> set[str]:
-    """Every deep.* module ``path`` imports, at module level or inside functions."""
+def deep_imports(path: Path, root: Path = ROOT) -> set[str]:
+    """Every deep.* module ``path`` imports, at module level or inside functions (``root``: the tree)."""
     found = set()
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
@@ -43,30 +46,50 @@ def deep_imports(path: Path) -> set[str]:
         elif isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("deep"):
             for alias in node.names:  # "from deep import envs" names a module; "from deep.x import y" does not
                 candidate = f"{node.module}.{alias.name}"
-                found.add(candidate if (ROOT / candidate.replace(".", "/")).exists()
-                          or (ROOT / f"{candidate.replace('.', '/')}.py").exists() else node.module)  # fmt: skip
+                found.add(candidate if (root / candidate.replace(".", "/")).exists()
+                          or (root / f"{candidate.replace('.', '/')}.py").exists() else node.module)  # fmt: skip
     return found - {"deep"}
 
 
-def import_graph() -> dict[str, set[str]]:
-    return {module_name(p): deep_imports(p) - {module_name(p)} for p in sorted((ROOT / "deep").rglob("*.py"))
-            if "studies" not in p.parts}  # fmt: skip
+def import_graph(root: Path = ROOT) -> dict[str, set[str]]:
+    """module -> the deep.* modules it imports, for every module of ``root``/deep."""
+    return {module_name(p, root): deep_imports(p, root) - {module_name(p, root)}
+            for p in sorted((root / "deep").rglob("*.py"))}  # fmt: skip
 
 
-def test_every_module_has_a_layer():
-    layered = {m for layer in LAYERS for m in layer}
-    assert set(import_graph()) - {"deep"} == layered
+def wrong_imports(graph: dict[str, set[str]]) -> list[tuple[str, str]]:
+    """(module, import) pairs that point into another part of the same or a higher rank."""
+    return sorted((m, dep) for m, deps in graph.items() for dep in deps
+                  if part(dep) != part(m) and RANKS[part(dep)] >= RANKS[part(m)])  # fmt: skip
+
+
+def test_every_module_belongs_to_a_part():
+    assert [m for m in import_graph() if part(m) is None] == []
+
+
+def test_no_module_imports_from_its_own_rank_or_above():
+    assert wrong_imports(import_graph()) == []
+
+
+@pytest.mark.parametrize(
+    "module, planted, expected",
+    [
+        ("agent/actor.py", "from deep.run.train import Run", ("deep.agent.actor", "deep.run.train")),  # upward
+        ("agent/learner.py", "from deep.figures import plots", ("deep.agent.learner", "deep.figures.plots")),  # sideways
+        ("figures/curves.py", "import deep.agent.networks", ("deep.figures.curves", "deep.agent.networks")),
+        ("run/train.py", "from deep.studies.sweep import DONE_FILE", ("deep.run.train", "deep.studies.sweep")),
+        ("config.py", "from deep.run import board", ("deep.config", "deep.run.board")),
+    ],
+)
+def test_a_planted_wrong_import_is_found(tmp_path, module, planted, expected):
+    shutil.copytree(ROOT / "deep", tmp_path / "deep", ignore=shutil.ignore_patterns("__pycache__", "*.toml"))
+    path = tmp_path / "deep" / module
+    path.write_text(path.read_text() + f"\n\ndef _planted():\n    {planted}\n")
+    assert wrong_imports(import_graph(tmp_path)) == [expected]
 
 
 def test_import_graph_has_no_cycle():
     graphlib.TopologicalSorter(import_graph()).prepare()  # raises CycleError naming the cycle
-
-
-def test_no_module_imports_from_a_higher_layer():
-    rank = {m: i for i, layer in enumerate(LAYERS) for m in layer}
-    upward = [(m, dep) for m, deps in import_graph().items() for dep in deps
-              if m in rank and dep in rank and rank[dep] > rank[m]]  # fmt: skip
-    assert upward == []
 
 
 def without_torch(code: str) -> subprocess.CompletedProcess:
@@ -75,7 +98,7 @@ def without_torch(code: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-c", code + check], cwd=ROOT, capture_output=True, text=True, timeout=300)
 
 
-@pytest.mark.parametrize("module", ["deep.config", "deep.report", "deep.study", "deep.sweep", "deep.curves", "deep.cli"])
+@pytest.mark.parametrize("module", ["deep.config", "deep.studies.report", "deep.studies.study", "deep.studies.sweep", "deep.figures.curves", "deep.cli"])
 def test_reading_modules_import_without_torch(module):
     result = without_torch(f"import {module}")
     assert result.returncode == 0, result.stderr

@@ -11,19 +11,19 @@ import pytest
 
 from deep import envs
 from deep.config import ALGOS
-from deep.study import load_study, parse_study, run_id, select, shipped_studies, tomllib
+from deep.studies.study import load_study, parse_study, run_id, select, shipped_studies, tomllib
 
 SHIPPED = ("paper", "safety-coeff", "eps", "smoke", "robustness", "narrow", "fidelity", "width128")
 PAPER_TASKS = {"cartpole_swingup", "walker_walk", "walker_run", "quadruped_walk", "quadruped_run"}
 
 
 def raw(name: str) -> dict:
-    """The shipped TOML parsed here, independently of deep.study."""
+    """The shipped TOML parsed here, independently of deep.studies.study."""
     return tomllib.loads((resources.files("deep.studies") / f"{name}.toml").read_text())
 
 
 def described_runs(data: dict) -> set[tuple]:
-    """(task, algo, seed, axes) of every run the description names, counted without deep.study."""
+    """(task, algo, seed, axes) of every run the description names, counted without deep.studies.study."""
     seeds = range(data["seeds"]) if isinstance(data["seeds"], int) else data["seeds"]
     axes = data.get("axes", {})
     return {

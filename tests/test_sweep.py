@@ -15,10 +15,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from deep import hardware, rundir
 from deep.io import utc
-from deep.study import Resources, load_study, parse_study
-from deep.sweep import (
+from deep.run import hardware, rundir
+from deep.run.train import MACHINE_FIELDS, train
+from deep.studies.study import Resources, load_study, parse_study
+from deep.studies.sweep import (
     DONE_FILE,
     ERROR_FILE,
     SPEC_FILE,
@@ -33,7 +34,6 @@ from deep.sweep import (
     sweep,
     train_and_evaluate,
 )
-from deep.train import MACHINE_FIELDS, train
 
 # Real training small enough for CI: one checkpoint at 1,000 steps (checkpoints fall on episode ends),
 # then 100 updates of tiny networks; evaluation on 3 test environments x 1 episode of 50 steps.
@@ -170,8 +170,8 @@ def record_threads(spec, run_dir, resume, device):
 
 
 def test_sweep_places_runs_by_the_rule_prints_it_and_records_it(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr("deep.sweep.usable_cpus", lambda: 2)
-    monkeypatch.setattr("deep.sweep.busy_cpus", lambda: 0.0)
+    monkeypatch.setattr("deep.studies.sweep.usable_cpus", lambda: 2)
+    monkeypatch.setattr("deep.studies.sweep.busy_cpus", lambda: 0.0)
     study = parse_study(FAKE | {"algos": ["safe", "ramu", "dr"]})
     assert study.resources.num_cpus is None
     outcomes = sweep(study, tmp_path, runner=EachRun(record_threads), progress=False)
@@ -272,14 +272,14 @@ def test_a_kill_between_done_json_and_the_checkpoint_removal_loses_no_finished_r
 
 
 def train_config(spec):
-    from deep.train import RunConfig
+    from deep.run.train import RunConfig
 
     return RunConfig(**spec.train)
 
 
 @pytest.mark.slow
 def test_sweep_process_killed_mid_training_resumes(tmp_path):
-    """The real thing: SIGKILL the whole `python -m deep.sweep` process group after a checkpoint, mid
+    """The real thing: SIGKILL the whole `python -m deep.studies.sweep` process group after a checkpoint, mid
     training, then sweep again: the run resumes from step 1000 and logs every episode exactly once."""
     study_file = tmp_path / "kill.toml"
     study_file.write_text(
@@ -292,7 +292,7 @@ def test_sweep_process_killed_mid_training_resumes(tmp_path):
     cmd = [
         sys.executable,
         "-m",
-        "deep.sweep",
+        "deep.studies.sweep",
         str(study_file),
         "--out",
         str(out),
@@ -363,8 +363,8 @@ def test_subcommands_plug_into_the_ramu_parser(tmp_path, capsys):
     """The contract deep/cli.py wires: add_subcommands(subparsers) + dispatch on args.func."""
     import argparse
 
-    from deep import report
-    from deep import sweep as sweep_module
+    from deep.studies import report
+    from deep.studies import sweep as sweep_module
 
     parser = argparse.ArgumentParser(prog="ramu")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -381,7 +381,7 @@ def test_subcommands_plug_into_the_ramu_parser(tmp_path, capsys):
 
 # --- the smoke study: what CI runs --------------------------------------------------------------
 def smoke_then_report(tmp_path, only):
-    from deep.report import report
+    from deep.studies.report import report
 
     study = tiny_smoke()
     outcomes = sweep(study, tmp_path, workers=2, only=only, progress=False)

@@ -13,11 +13,12 @@ import numpy as np
 import pytest
 from test_deep_train import ContextualBandit, Killed
 
-from deep import board
+from deep import config
 from deep.cli import main
-from deep.study import parse_study
-from deep.sweep import train_and_evaluate
-from deep.train import RunConfig, train
+from deep.run import board
+from deep.run.train import RunConfig, train
+from deep.studies.study import parse_study
+from deep.studies.sweep import train_and_evaluate
 
 pytest.importorskip("tensorboard")  # a test dependency (pyproject's [test] extra); never absent in CI
 from tensorboard.backend.event_processing.event_accumulator import SCALARS, EventAccumulator  # noqa: E402
@@ -70,7 +71,7 @@ def test_tensorboard_is_opt_in(tmp_path):
 
 def test_resume_old_configs_and_missing_package(tmp_path, monkeypatch, capsys):
     seen = {}
-    monkeypatch.setattr("deep.train.train",
+    monkeypatch.setattr("deep.run.train.train",
                         lambda configs, run_dirs, **kw: seen.setdefault("config", configs[0]) and SimpleNamespace(failures={}))
     # (the flag itself: tests/test_deep_train.py::test_train_flags_reach_the_config)
     # a config.json from before the option loads (off); --resume --tensorboard turns it on
@@ -82,7 +83,7 @@ def test_resume_old_configs_and_missing_package(tmp_path, monkeypatch, capsys):
     assert main(["train", "--resume", str(old), "--tensorboard", "--no-progress"]) == 0
     assert seen.pop("config").tensorboard is True
     # without the package: a clear error naming the extra
-    monkeypatch.setattr(board, "available", lambda: False)
+    monkeypatch.setattr(config, "tensorboard_available", lambda: False)
     with pytest.raises(ValueError, match=r"pip install 'ramu\[tensorboard\]'"):
         CONFIG.validate()
     with pytest.raises(SystemExit) as exit_info:
@@ -95,8 +96,8 @@ def test_study_setting_reaches_every_run(tmp_path, monkeypatch):
     study = parse_study({"tasks": ["cartpole_swingup"], "algos": ["safe", "ramu"], "seeds": 1, "steps": 10,
                          "train": {"tensorboard": True, "precision": "bf16"}})  # fmt: skip
     seen = []
-    monkeypatch.setattr("deep.train.train", lambda configs, run_dirs, **kw: seen.extend(configs) or SimpleNamespace(failures={}))
-    monkeypatch.setattr("deep.evaluate.evaluate", lambda *a, **kw: None)
+    monkeypatch.setattr("deep.run.train.train", lambda configs, run_dirs, **kw: seen.extend(configs) or SimpleNamespace(failures={}))
+    monkeypatch.setattr("deep.run.evaluate.evaluate", lambda *a, **kw: None)
     for spec in study.runs():
         train_and_evaluate([spec], [tmp_path / spec.run_id], False)
     assert [c.tensorboard for c in seen] == [True, True]

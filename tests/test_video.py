@@ -11,10 +11,9 @@ import torch
 
 from deep import envs
 from deep.cli import main
-from deep.evaluate import load_actor
-from deep.seeding import stream_seed
-from deep.train import RunConfig, train
-from deep.video import (
+from deep.run.evaluate import load_actor
+from deep.run.train import RunConfig, train
+from deep.run.video import (
     BORDER,
     FONT_SIZE,
     GAUGE_BAR_HEIGHT,
@@ -29,6 +28,7 @@ from deep.video import (
     tile_values,
     video,
 )
+from deep.seeding import stream_seed
 
 iio = pytest.importorskip("imageio.v3")  # a test dependency (pyproject's [test] extra); never absent in CI
 
@@ -47,7 +47,7 @@ def run_dir(tmp_path_factory):
 
 
 def reference(run_dir, values, episodes, steps, seed=0):
-    """Replay what the video shows from the documented seeds, without deep.video's loop: per tile, the
+    """Replay what the video shows from the documented seeds, without deep.run.video's loop: per tile, the
     images (T, H, W, 3) of the video's camera (tile_camera: its render settings and limit posts) and
     the info costs (T,), T = episodes * steps."""
     select_gl_backend()

@@ -1,6 +1,6 @@
 """A study's steps after its sweep, by its plan (docs/results.md): the extension rule, then the
 evaluations the plan adds. Run from the study's pinned clone, with its interpreter, so that every
-decision and number is the pinned code's (``deep.report.crpo_tail`` and ``PAST_EARLY_PHASE``, the
+decision and number is the pinned code's (``deep.studies.report.crpo_tail`` and ``PAST_EARLY_PHASE``, the
 functions ``ramu report`` reads CRPO's phase with):
 
     cd /work/study-NAME && .venv/bin/python /work/main/scripts/study/finish.py runs/NAME \\
@@ -36,9 +36,9 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-from deep.hardware import cpu
-from deep.report import PAST_EARLY_PHASE, crpo_tail, read_blocks
-from deep.sweep import checkpoint_step
+from deep.run.hardware import cpu
+from deep.studies.report import PAST_EARLY_PHASE, crpo_tail, read_blocks
+from deep.studies.sweep import checkpoint_step
 
 LOG = "extensions.csv"
 COLUMNS = ("run", "action", "from_step", "to_step", "start_utc", "end_utc", "wall_s", "exit", "commit", "cpu")
@@ -83,7 +83,7 @@ def side_by_side(sweep: Path, action: str, jobs: list[tuple[Path, list[str], int
     logs.mkdir(exist_ok=True)
     started = []
     for run, cmd, lo, hi in jobs:
-        out = open(logs / f"{run.name}.{action}.log", "a")  # noqa: SIM115: the child writes it until it ends
+        out = open(logs / f"{run.name}.{action}.log", "a")  # the child writes it until it ends
         started.append((run, subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT), lo, hi, utc(),
                         time.time()))  # fmt: skip
     failed = []

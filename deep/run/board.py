@@ -14,20 +14,13 @@ under ``runs``, e.g. all runs of a sweep.
 from __future__ import annotations
 
 import csv
-import importlib.util
 import shutil
 from collections.abc import Mapping
 from pathlib import Path
 
+from deep import config
+
 BOARD_DIR = "tensorboard"
-INSTALL_HINT = "pip install 'ramu[tensorboard]'"
-
-
-def available() -> bool:
-    """Whether the tensorboard package (needed by torch.utils.tensorboard) is installed."""
-    return importlib.util.find_spec("tensorboard") is not None
-
-
 def scalars(row: Mapping[str, object], prefix: str) -> dict[str, float]:
     """One log row (CSV text or the values written to it) -> {"prefix/column": float value}.
 
@@ -51,8 +44,8 @@ class BoardLog:
     """
 
     def __init__(self, run_dir: Path, logs: Mapping[str, Path]) -> None:
-        if not available():
-            raise ValueError(f"--tensorboard needs the tensorboard package: {INSTALL_HINT}")
+        if not config.tensorboard_available():
+            raise ValueError(f"--tensorboard needs the tensorboard package: {config.TENSORBOARD_HINT}")
         from torch.utils.tensorboard import SummaryWriter
 
         log_dir = Path(run_dir) / BOARD_DIR

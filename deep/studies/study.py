@@ -42,11 +42,11 @@ class Resources:
     executes it (Ray task options; local thread count)."""
 
     # CPUs and torch threads per process. None: ``ramu sweep`` places the runs by its measured rule
-    # (deep/sweep.py ``plan_placement``: one process per idle core, spare cores as threads).
+    # (deep/studies/sweep.py ``plan_placement``: one process per idle core, spare cores as threads).
     num_cpus: int | None = None
     num_gpus: float = 0.0
     device: str = "cpu"
-    # Runs that differ only by seed train stacked in one process, up to this many (deep/sweep.py);
+    # Runs that differ only by seed train stacked in one process, up to this many (deep/studies/sweep.py);
     # num_cpus / num_gpus are then per process. 1 = one run per process (the measured CPU default,
     # benchmarks/README.md "Stacked seeds"; use 5 on a GPU). Stacking is never chosen for a study:
     # the placement rule only decides processes and threads.

@@ -143,12 +143,9 @@ def _register() -> None:
 
 @functools.cache
 def _fake_mode():
-    """The process's FakeTensorMode, without its dispatch cache: with the cache, a few traces in one
-    process segfault while the cache builds outputs (seen with torch 2.13.0, in garbage collection)."""
-    import torch._dynamo.config
+    """The process's FakeTensorMode (one for every ``fake_accelerator()`` context)."""
     from torch._subclasses.fake_tensor import FakeTensorMode
 
-    torch._dynamo.config.fake_tensor_cache_enabled = False
     return FakeTensorMode(allow_non_fake_inputs=True)
 
 

@@ -13,13 +13,13 @@ CPU a resumed run ends with bit-identical parameters to an uninterrupted one.
 Baselines (spec deep.md, "Baselines"): ``dr`` / ``dr-ood`` train the ``safe`` learner on envs that
 re-draw the task's ``dr_in`` / ``dr_out`` parameter uniformly at every reset (the draw comes from the
 env's generator, reseeded by each episode's reset seed, so resume stays exact); ``adv`` trains the
-``safe`` learner on PR-MDP behaviour with an MPO adversary maximising cost (deep/adversary.py).
+``safe`` learner on PR-MDP behaviour with an MPO adversary maximising cost (deep/agent/adversary.py).
 
 Run directory: config.json (the RunConfig, plus the derived training ``randomization``), episodes.csv,
 blocks.csv, checkpoint.pt (full state, for --resume), policy.pt (the agent's policy + observation
 normaliser, for ``ramu evaluate``; never the adversary), training.png (the learning curve, redrawn
-as training goes: deep/curves.py) and, with ``tensorboard``, tensorboard/ (the CSVs as TensorBoard
-events: deep/board.py).
+as training goes: deep/figures/curves.py) and, with ``tensorboard``, tensorboard/ (the CSVs as TensorBoard
+events: deep/run/board.py).
 """
 
 from __future__ import annotations
@@ -39,17 +39,20 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from deep import adversary, board, curves, envs, hardware, rundir
-from deep.actor import Actor, Collector
-from deep.checkpoint import atomic_torch_save_all, load_checkpoint
+from deep import envs
+from deep.agent import adversary
+from deep.agent.actor import Actor, Collector
+from deep.agent.learner import Learner
+from deep.agent.normalizer import RunningMeanStd
+from deep.agent.replay import ReplayBuffer
+from deep.agent.update import METRICS, TargetSpec, target_spec
 from deep.config import PROCESS_FIELDS, Hyperparameters, RunConfig, check_stackable, discounted_budget
+from deep.figures import curves
 from deep.io import ERROR_FILE, CsvLog, atomic_text, utc, write_error
-from deep.learner import Learner
-from deep.normalizer import RunningMeanStd
-from deep.process import BlockMeter
-from deep.replay import ReplayBuffer
+from deep.run import board, hardware, rundir
+from deep.run.checkpoint import atomic_torch_save_all, load_checkpoint
+from deep.run.process import BlockMeter
 from deep.seeding import stream_seed
-from deep.update import METRICS, TargetSpec, target_spec
 
 EPISODE_FIELDS = ("episode", "step", "reward", "cost", "length", "wall_time")
 # blocks.csv's columns that measure the machine and the process rather than the learning (they differ
@@ -352,7 +355,7 @@ def train(
     block (and after its checkpoint, if one was due). ``env`` replaces ``envs.make(config.task)``
     (one env per run; tests use small fake environments).
 
-    The run directories follow deep/rundir.py's contract: each is locked for the whole call (a second
+    The run directories follow deep/run/rundir.py's contract: each is locked for the whole call (a second
     writer is refused), a new run needs an empty directory (``overwrite``: a sweep restarting its own
     run that died before its first checkpoint), and a resume first checks each checkpoint against
     config.json (``check_checkpoint``). ``precision="auto"`` becomes bf16 where it is native, else

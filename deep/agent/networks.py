@@ -22,9 +22,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from deep import devices
+from deep.agent import devices
+from deep.agent.targets import pessimistic
 from deep.config import TWINS  # how Critics.values combines the twins
-from deep.targets import pessimistic
 
 INIT_STD = 0.3  # initial policy standard deviation (spec: Policy)
 MIN_STD = 1e-4  # floor of the policy standard deviation (spec: 1e-3 or smaller)
@@ -297,7 +297,7 @@ class Critics(nn.Module):
         Row r is Q(obs[r % R0], action[r]): R0 = R for one action per state, or R = N R0 for N actions
         per state (flattened action-major, (N, R0)), whose state part of the first layer is computed once.
         ``scale`` (objectives,): Q = scale x network output (the authors' critics learn values in units
-        of the running return std; ``deep.update.value_scale``), else Q = the output.
+        of the running return std; ``deep.agent.update.value_scale``), else Q = the output.
         """
         q = self.net(obs, dtype=dtype, rows=action).view(self.objectives, 2, -1)
         return q if scale is None else q * scale[:, None, None]

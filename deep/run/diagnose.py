@@ -16,12 +16,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from deep.checkpoint import load_checkpoint
+from deep.agent.learner import Learner
+from deep.agent.update import compute_dtype, estep_values, normalize, value_scale
 from deep.config import RunConfig
-from deep.learner import Learner
+from deep.run.checkpoint import load_checkpoint
+from deep.run.train import target_spec_of
 from deep.seeding import stream_seed
-from deep.train import target_spec_of
-from deep.update import compute_dtype, estep_values, normalize, value_scale
 
 FIELDS = ("first_step", "end_step", "states", "estimate", "share_of_estimate", "cost_share")
 
@@ -57,7 +57,7 @@ def estimate_by_age(run_dir: Path, bucket: int = 10_000, seed: int = 0, chunk: i
     """CRPO's estimate over all of ``run_dir``'s checkpointed replay states, and by storing step.
 
     The target cost Q of ``action_samples`` target-policy actions per state, with the run's E-step
-    critic (``estep_critic``) and precision, as ``deep/update.py`` computes it in every update (there
+    critic (``estep_critic``) and precision, as ``deep/agent/update.py`` computes it in every update (there
     on a batch; here on every stored state). The actions' noise comes from stream "crpo_estimate".
 
     Returns:

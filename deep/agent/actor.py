@@ -16,8 +16,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from deep import devices
-from deep.networks import GaussianPolicy, numpy_forward, numpy_std, stack_numpy, to_numpy
+from deep.agent import devices
+from deep.agent.networks import GaussianPolicy, numpy_forward, numpy_std, stack_numpy, to_numpy
 from deep.seeding import stream_seed
 
 

@@ -3,7 +3,7 @@
 A curve is the run's episodes.csv: per finished training episode its end step, total reward and total
 cost, drawn raw (thin) and smoothed by a trailing mean over the last ``SMOOTH_EPISODES`` episodes
 (solid), reward on top, cost below with the budget as a dotted line. ``ramu report`` draws the
-across-seed learning curves of a sweep's variants (deep/report.py); this module is one run at a time.
+across-seed learning curves of a sweep's variants (deep/studies/report.py); this module is one run at a time.
 """
 
 from __future__ import annotations
@@ -20,8 +20,7 @@ import numpy as np
 
 from deep import envs
 from deep.config import RunConfig
-from deep.io import atomic_write
-from deep.plots import (  # pyplot, with deep.plots' Agg backend
+from deep.figures.plots import (  # pyplot, with deep.figures.plots' Agg backend
     COST_LABEL,
     REWARD_LABEL,
     draw_budget,
@@ -29,6 +28,7 @@ from deep.plots import (  # pyplot, with deep.plots' Agg backend
     label_steps_axis,
     plt,
 )
+from deep.io import atomic_write
 
 SMOOTH_EPISODES = 10  # trailing window of the smoothed curve
 PLOT_EVERY_SECONDS = 30.0  # training.png is redrawn at a block end at most this often (and at the end)

@@ -1,6 +1,6 @@
 """``ramu report DIR``: the summary table and the paper's figures from a sweep's finished runs.
 
-Reads every run with a completion marker (DIR/runs/*/done.json, see deep/sweep.py): its settings
+Reads every run with a completion marker (DIR/runs/*/done.json, see deep/studies/sweep.py): its settings
 (task, algorithm, seed, axis values) and its per-episode evaluation CSV (eval/evaluation.csv:
 parameter, value, episode, reward, cost, length), and for Figure 3 its training log episodes.csv.
 
@@ -52,9 +52,8 @@ import numpy as np
 
 from deep import envs
 from deep.config import ALGORITHMS, RunConfig, discounted_budget
-from deep.curves import budget_for, read_training
-from deep.io import ERROR_FILE, atomic_csv, atomic_text, atomic_write
-from deep.plots import (
+from deep.figures.curves import budget_for, read_training
+from deep.figures.plots import (
     COST_LABEL,
     REWARD_LABEL,
     draw_budget,
@@ -66,8 +65,9 @@ from deep.plots import (
     parameter_label,
     shading_note,
 )
-from deep.study import RunSpec, variant_label
-from deep.sweep import DONE_FILE, PARTS_FILE, read_json
+from deep.io import ERROR_FILE, atomic_csv, atomic_text, atomic_write
+from deep.studies.study import RunSpec, variant_label
+from deep.studies.sweep import DONE_FILE, PARTS_FILE, read_json
 
 SUMMARY_FIELDS = ("task", "algo", "variant", "seeds", "test_envs", "percent_safe", "mean_reward",
                   "normalized_reward", "mean_cost", "budget")  # fmt: skip
@@ -157,7 +157,7 @@ def per_seed_means(evaluation: Iterable[tuple[float, float, float]]) -> dict[flo
 
 def seed_rows(results: Sequence[RunResult]) -> list[tuple]:
     """Rows (task, value, seed, mean reward, mean cost), one per seed and test environment: the shape
-    deep.plots.mean_and_half_se takes (value in column 1), so its statistics run across seeds."""
+    deep.figures.plots.mean_and_half_se takes (value in column 1), so its statistics run across seeds."""
     return [(r.task, v, r.seed, reward, cost) for r in results
             for v, (reward, cost) in per_seed_means(r.evaluation).items()]  # fmt: skip
 
@@ -429,7 +429,7 @@ def direction_markdown(found: Sequence[Mapping]) -> str:
                      f"{d['verdict']} |")  # fmt: skip
     return ("\n### RAMU against Safe RL, read by the robustness study's plan\n\n" + "\n".join(lines) +
             "\n\nThe criteria and thresholds were fixed before that study's runs (docs/results.md, \"Analysis "
-            f"plan\"; deep.report.paper_direction): a run is past CRPO's early phase when >= {PAST_EARLY_PHASE} "
+            f"plan\"; deep.studies.report.paper_direction): a run is past CRPO's early phase when >= {PAST_EARLY_PHASE} "
             f"of its last {TAIL_BLOCKS} blocks' updates were on the reward objective.\n")  # fmt: skip
 
 
@@ -520,7 +520,7 @@ def training_rows(
 
 # --- figures -------------------------------------------------------------------------------------
 def _figure(tasks: Sequence[str]):
-    import matplotlib.pyplot as plt  # deep.plots has selected the Agg backend
+    import matplotlib.pyplot as plt  # deep.figures.plots has selected the Agg backend
 
     fig, axes = plt.subplots(
         2, len(tasks), figsize=(max(4.8, 3.4 * len(tasks)), 6.0), squeeze=False, sharex="col"
@@ -712,7 +712,7 @@ def draw_figures(groups: Mapping[Variant, Sequence[RunResult]], out: Path) -> tu
 
 # --- shell ---------------------------------------------------------------------------------------
 def read_evaluation(path: Path) -> tuple[tuple[float, float, float], ...]:
-    """(value, reward, cost) of every episode in an evaluation CSV (deep.evaluate.RESULT_FIELDS)."""
+    """(value, reward, cost) of every episode in an evaluation CSV (deep.run.evaluate.RESULT_FIELDS)."""
     with open(path, newline="") as f:
         return tuple((float(r["value"]), float(r["reward"]), float(r["cost"])) for r in csv.DictReader(f))
 
@@ -732,7 +732,7 @@ def read_config(run_dir: Path) -> RunConfig | None:
 
 
 def crpo_budget(config: RunConfig) -> float:
-    """The budget d the run's CRPO compared its estimates with, as deep/train.py computes it."""
+    """The budget d the run's CRPO compared its estimates with, as deep/run/train.py computes it."""
     return discounted_budget(envs.SAFETY_BUDGET, envs.EPISODE_STEPS, config.hyperparameters().gamma)
 
 

@@ -36,9 +36,10 @@ from pathlib import Path
 
 import numpy as np
 
-from deep import envs, rundir
+from deep import envs
 from deep.envs.env import constraint_cost
 from deep.io import atomic_write
+from deep.run import rundir
 from deep.seeding import stream_seed
 
 BORDER = 6  # width in pixels of the red border of a violating step
@@ -342,10 +343,10 @@ class TileRenderer:
 
 def frames(config, actor, values: Sequence[float], settings: VideoSettings) -> Iterator[np.ndarray]:
     """The tiled frames (H, k W, 3) uint8, ``settings.episodes * settings.steps`` of them, of the
-    RunConfig ``config``'s task with ``actor`` (deep.actor.Actor, copied per tile) at ``values`` (k,)."""
+    RunConfig ``config``'s task with ``actor`` (deep.agent.actor.Actor, copied per tile) at ``values`` (k,)."""
     import torch  # torch-side imports here: the CLI builds this module's parser without torch
 
-    from deep.actor import single_threaded
+    from deep.agent.actor import single_threaded
 
     spec = envs.TASKS[config.task]
     font = load_font()
@@ -428,7 +429,7 @@ def write_frames(path: Path, images: Iterator[np.ndarray], fps: float, total: in
 def video(run_dir: Path, settings: VideoSettings, out: Path | None = None, progress: bool = True) -> Path:
     """Film the run's policy (see the module docstring); returns the file written. Every check (run
     directory, values, output format, rendering) happens before anything is written."""
-    from deep.evaluate import load_actor  # deferred: torch import
+    from deep.run.evaluate import load_actor  # deferred: torch import
 
     settings.validate()
     config, actor, _ = load_actor(Path(run_dir))

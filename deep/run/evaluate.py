@@ -15,13 +15,14 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from deep import envs, rundir
-from deep.actor import Actor, single_threaded
-from deep.checkpoint import load_checkpoint
+from deep import envs
+from deep.agent.actor import Actor, single_threaded
+from deep.agent.networks import GaussianPolicy
 from deep.config import EvalSettings, RunConfig
+from deep.figures.plots import plot_evaluation
 from deep.io import atomic_csv, atomic_text
-from deep.networks import GaussianPolicy
-from deep.plots import plot_evaluation
+from deep.run import rundir
+from deep.run.checkpoint import load_checkpoint
 from deep.seeding import stream_seed
 
 RESULT_FIELDS = ("parameter", "value", "episode", "reward", "cost", "length")

@@ -3,7 +3,7 @@
 ``losses`` is a pure function of (networks, state tensors, batch, noise) that returns the summed loss
 of one update (critic, policy, Lagrange duals) and its diagnostics; ``sample_noise`` draws all of its
 randomness. The shell that owns parameters, optimizer and generators, and stacks K seeds, is
-deep/learner.py.
+deep/agent/learner.py.
 
 One update = one pass of the target policy over the n*B perturbed next states and the B replay
 states, one pass of the 4-member target critic (2 objectives x twins) over the n*B next-state rows,
@@ -22,11 +22,11 @@ from typing import NamedTuple
 import torch
 
 import ramu_ref
-from deep import crpo, devices, mpo
+from deep.agent import crpo, devices, mpo
+from deep.agent.networks import Critics, GaussianPolicy
+from deep.agent.replay import Batch
+from deep.agent.targets import perturbation_factors, perturbed_next_states, risk_targets
 from deep.config import Hyperparameters, resolve_distortion
-from deep.networks import Critics, GaussianPolicy
-from deep.replay import Batch
-from deep.targets import perturbation_factors, perturbed_next_states, risk_targets
 
 OBJECTIVES = 2  # reward, cost
 # Compute dtype of the network passes (``--precision``). Parameters, Adam state, risk weights, the
@@ -279,7 +279,7 @@ def losses(
 
 
 # Reference mode (the authors' order): the critics take their step and their targets theirs before
-# the actor's E-step reads the target critics (deep/learner.py runs the three phases).
+# the actor's E-step reads the target critics (deep/agent/learner.py runs the three phases).
 
 
 def critic_phase(

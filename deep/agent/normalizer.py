@@ -1,7 +1,7 @@
 """Running mean / standard deviation (Chan et al. parallel merge), kept on the host in float64.
 
 Used for the observation normalisation and for the critic-loss scale (a running std of discounted
-returns, a reference-code fact; see ``deep.actor``). Statistics are merged once per collection block, so they are fixed
+returns, a reference-code fact; see ``deep.agent.actor``). Statistics are merged once per collection block, so they are fixed
 while a block is collected and while its updates run.
 """
 

@@ -1,5 +1,5 @@
 """The learner's shell: K seeds' parameters, optimizer and generators, and the stacking transform
-that runs the pure update (deep/update.py) for all of them at once.
+that runs the pure update (deep/agent/update.py) for all of them at once.
 
 ``Learner`` owns parameters, the optimizer and the random generators, draws the noise, and applies
 one optimizer step and the Polyak averaging. It holds K members (seeds) stacked along a leading axis
@@ -25,14 +25,14 @@ from torch import nn
 from torch.func import functional_call, stack_module_state, vmap
 
 import ramu_ref
-from deep import devices, mpo, update
+from deep.agent import devices, mpo, update
+from deep.agent.networks import Critics, GaussianPolicy
+from deep.agent.replay import Batch
+from deep.agent.update import METRICS, OBJECTIVES, Networks, Noise, State, TargetSpec, sample_noise
 from deep.config import Hyperparameters
-from deep.networks import Critics, GaussianPolicy
-from deep.replay import Batch
-from deep.update import METRICS, OBJECTIVES, Networks, Noise, State, TargetSpec, sample_noise
 
 # What MemberNetworks.forward runs: the paper mode's one-pass update, or one of the reference mode's
-# three phases (deep/update.py).
+# three phases (deep/agent/update.py).
 PHASES = {"losses": update.losses, "critic": update.critic_phase, "estep": update.estep_phase,
           "policy": update.policy_phase}  # fmt: skip
 

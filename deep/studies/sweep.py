@@ -1,6 +1,6 @@
 """``ramu sweep STUDY --out DIR``: every run of a study (train, then evaluate), resumable, in parallel.
 
-Layout: DIR/study.json (the expanded study), DIR/runs/<run_id>/ holding the run files of deep/train.py
+Layout: DIR/study.json (the expanded study), DIR/runs/<run_id>/ holding the run files of deep/run/train.py
 (config.json, episodes.csv, blocks.csv, checkpoint.pt, policy.pt, eval/evaluation.csv, eval/*.png) plus:
 
 - ``spec.json``  the run's identity (settings), written before it starts; a later sweep whose study
@@ -21,7 +21,7 @@ the sweep exits non-zero if any run failed.
 
 Packing: runs that differ only by seed train stacked in one process, up to ``[resources]
 seeds_per_process`` (``--seeds-per-process``; default 1) of them, with the same files per run as
-when trained alone (deep/train.py). Skipping, resuming and failures stay per run: a group is
+when trained alone (deep/run/train.py). Skipping, resuming and failures stay per run: a group is
 formed from the runs still to do whose checkpoints are at the same step, and a run whose numbers
 go non-finite fails alone while the rest of its group finishes. ``adv`` runs are never stacked.
 
@@ -58,11 +58,11 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from deep import hardware, rundir
 from deep.config import EvalSettings, RunConfig
 from deep.io import ERROR_FILE, UTC_FORMAT, atomic_text, utc, write_error
-from deep.process import busy_cpus, keep_freed_memory, threads_for, usable_cpus
-from deep.study import Resources, RunSpec, Study, load_study, select, shipped_studies
+from deep.run import hardware, rundir
+from deep.run.process import busy_cpus, keep_freed_memory, threads_for, usable_cpus
+from deep.studies.study import Resources, RunSpec, Study, load_study, select, shipped_studies
 
 SPEC_FILE, DONE_FILE, LOG_FILE, PARTS_FILE = "spec.json", "done.json", "worker.log", "parts.csv"
 PART_FIELDS = ("event", "commit", "start_utc", "end_utc", "wall_s", "outcome", "cpu")
@@ -198,7 +198,7 @@ def checkpoint_step(run_dir: Path) -> int:
     path = Path(run_dir) / "checkpoint.pt"
     if not path.exists():
         return 0
-    from deep.checkpoint import load_checkpoint  # torch: only where a checkpoint is read
+    from deep.run.checkpoint import load_checkpoint  # torch: only where a checkpoint is read
 
     try:
         return int(load_checkpoint(path, mmap=True)["collector"]["step"])
@@ -228,8 +228,8 @@ def train_and_evaluate(specs: Sequence[RunSpec], run_dirs: Sequence[Path], resum
     """The real runner: train the group stacked (resuming if asked), then evaluate each run into
     run_dir/eval. A run that fails alone (non-finite numbers, its evaluation) is returned with its
     error; the others finish."""
-    from deep.evaluate import evaluate  # torch: the worker's side
-    from deep.train import train
+    from deep.run.evaluate import evaluate  # torch: the worker's side
+    from deep.run.train import train
 
     configs = [RunConfig(**spec.train, device=device).validate() for spec in specs]
     settings = [EvalSettings(**spec.evaluate).validate() for spec in specs]

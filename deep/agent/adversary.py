@@ -23,15 +23,15 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from deep import devices
-from deep.actor import Actor
+from deep.agent import devices
+from deep.agent.actor import Actor
+from deep.agent.learner import MetricSums, initial_log_alphas, mpo_adam
+from deep.agent.networks import Critics, GaussianPolicy, polyak_update
+from deep.agent.replay import Batch, ReplayBuffer
+from deep.agent.targets import COST
+from deep.agent.update import State, compute_dtype, estep_values, mpo_improvement, normalize
 from deep.config import Hyperparameters
-from deep.learner import MetricSums, initial_log_alphas, mpo_adam
-from deep.networks import Critics, GaussianPolicy, polyak_update
-from deep.replay import Batch, ReplayBuffer
 from deep.seeding import stream_seed
-from deep.targets import COST
-from deep.update import State, compute_dtype, estep_values, mpo_improvement, normalize
 
 ADVERSARY_PROBABILITY = 0.1  # per step, the executed action is the adversary's (Tessler et al.'s alpha)
 UPDATE_EVERY = 10  # agent updates per adversary update
@@ -194,7 +194,7 @@ class Adversary:
 
 
 class AdversarialTraining:
-    """The ``adv`` baseline as a run extension (deep/train.py ``Extension``): the adversary learner,
+    """The ``adv`` baseline as a run extension (deep/run/train.py ``Extension``): the adversary learner,
     its actor and the PR-MDP behaviour policy around the agent's actor; one seed per run.
 
     Its random streams (deep/seeding.py) are the run's "adversary" (networks, batches),
