@@ -2,7 +2,7 @@
 
 Everything here is a pure function of an XML tree and a float: a perturbation edits a copy of the
 pristine dm_control model XML, and the shell compiles the result into a new Physics. The edits are
-the Real-World RL Suite's (see ``shared/spec/environments.md``).
+the Real-World RL Suite's (the paper's Tables 3 and 4; docs/envs.md).
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 ``TASKS[name]`` is a frozen :class:`TaskSpec` holding everything the paper's protocol needs: the
 dm_control (domain, task), the active constraint and its default safety coefficient, the test
 perturbation and its 21-value evaluation grid, and the in-/out-of-distribution domain-randomization
-ranges. Facts come from ``shared/spec/environments.md`` (paper Tables 3 and 4).
+ranges. Facts come from the paper's Tables 3 and 4 and the Real-World RL Suite (docs/envs.md).
 """
 
 from __future__ import annotations
