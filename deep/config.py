@@ -2,7 +2,7 @@
 
 Pure data, importable without torch (``ramu report``, ``ramu plot``, ``ramu sweep --list`` and the
 study parser read runs through this module). Every default lives here once: ``Hyperparameters``
-holds the paper's values (spec deep.md, paper Table 5), ``RunConfig`` takes its knobs' defaults from
+holds the paper's values (paper Table 5), ``RunConfig`` takes its knobs' defaults from
 it, and the CLI's flags default to None so that a flag's absence is visible (deep/cli.py).
 Validation that needs torch (a CUDA device present) happens where the device is used (deep/agent/learner.py).
 """
@@ -23,7 +23,7 @@ from deep import envs
 
 @dataclass(frozen=True)
 class Algorithm:
-    """How an algorithm of the reproduction trains (spec deep.md, "Baselines").
+    """How an algorithm of the reproduction trains (docs/deep.md, *Baselines*).
 
     ``learner``: whose targets and objective the learner uses (ramu, ramu-expectation, safe, mpo);
     ``risk``: takes risk_reward / risk_cost; ``perturbed``: takes eps / samples (RAMU's perturbed next
@@ -70,7 +70,7 @@ def discounted_budget(episode_budget: float, episode_length: int, gamma: float) 
 
 @dataclass(frozen=True)
 class Hyperparameters:
-    """Paper Table 5 and the reference-code facts (spec deep.md, "Networks and training")."""
+    """Paper Table 5 and the reference-code facts (docs/deep.md, *The algorithm as implemented*)."""
 
     hidden: int = 256  # width of the 3 hidden layers (smaller only for quick tests/demos)
     gamma: float = 0.99

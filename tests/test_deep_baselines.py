@@ -1,4 +1,4 @@
-"""The baselines of the paper (spec deep.md, "Baselines"): domain randomization (dr, dr-ood) and
+"""The baselines of the paper (docs/deep.md, *Baselines*): domain randomization (dr, dr-ood) and
 adversarial RL (adv: action-robust PR-MDP with an MPO adversary maximising cost)."""
 
 from __future__ import annotations
@@ -173,7 +173,7 @@ def test_adversary_e_step_favours_high_cost_and_agent_cost_branch_low_cost():
 def test_dr_training_env_draws_inside_registry_range_and_varies(algo, task, tmp_path):
     spec = envs.TASKS[task]
     parameter, low, high = {
-        ("dr", "walker_walk"): ("torso_length", 0.2, 0.4),  # spec environments.md, Tables 3-4
+        ("dr", "walker_walk"): ("torso_length", 0.2, 0.4),  # paper Tables 3-4
         ("dr-ood", "cartpole_swingup"): ("pole_mass", 0.05, 0.15),
     }[(algo, task)]
     config = RunConfig(task, algo=algo, steps=30, initial_steps=30, block=30, episode_steps=5, seed=2, **TINY)

@@ -1,4 +1,4 @@
-"""CRPO switching (spec deep.md, "CRPO switching"): the branch flips exactly at the budget."""
+"""CRPO switching (docs/deep.md, *The algorithm as implemented*): the branch flips exactly at the budget."""
 
 from __future__ import annotations
 

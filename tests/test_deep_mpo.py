@@ -1,4 +1,4 @@
-"""MPO E-step temperature, decoupled KL M-step, and action penalty (spec deep.md, "MPO policy update")."""
+"""MPO E-step temperature, decoupled KL M-step, and action penalty (docs/deep.md, *The algorithm as implemented*)."""
 
 from __future__ import annotations
 

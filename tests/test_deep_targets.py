@@ -1,4 +1,4 @@
-"""RAMU critic targets (spec deep.md, "RAMU critic targets"): expected values computed independently."""
+"""RAMU critic targets (docs/deep.md, *The algorithm as implemented*): expected values computed independently."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Adversarial RL baseline (``--algo adv``): action-robust PR-MDP (Tessler et al. 2019; spec deep.md).
+"""Adversarial RL baseline (``--algo adv``): action-robust PR-MDP (Tessler et al. 2019; docs/deep.md, *The algorithm as implemented*).
 
 With probability ``ADVERSARY_PROBABILITY`` (0.1) per step the executed action is the adversary's
 instead of the agent's. The adversary is a policy of the agent's architecture, trained with the

@@ -1,4 +1,4 @@
-"""CRPO switching (Xu et al. 2021; spec deep.md, "CRPO switching").
+"""CRPO switching (Xu et al. 2021; docs/deep.md, *The algorithm as implemented*).
 
 Per update, the constraint is estimated from the batch as the mean over replay states and the N
 sampled actions of the (pessimistic) target cost Q. If it exceeds the discounted per-step budget

@@ -1,4 +1,4 @@
-"""MPO policy improvement (spec deep.md, "MPO policy update"; Abdolmaleki et al. 2018).
+"""MPO policy improvement (docs/deep.md, *The algorithm as implemented*; Abdolmaleki et al. 2018).
 
 E-step: for each replay state, N actions from the target policy are weighted by softmax(Q / eta),
 with the temperature eta solving the convex dual (Liu et al. 2022 solve it exactly per update)

@@ -1,4 +1,4 @@
-"""Networks: ensemble MLPs for the twin critics and the diagonal Gaussian policy (spec deep.md, Networks).
+"""Networks: ensemble MLPs for the twin critics and the diagonal Gaussian policy (docs/deep.md, *The algorithm as implemented*).
 
 Every network is an *ensemble* MLP: its parameters carry a leading member axis E, and one batched
 matmul (``torch.baddbmm``) evaluates all members at once. The critic of the constrained learner is a
@@ -26,8 +26,8 @@ from deep.agent import devices
 from deep.agent.targets import pessimistic
 from deep.config import TWINS  # how Critics.values combines the twins
 
-INIT_STD = 0.3  # initial policy standard deviation (spec: Policy)
-MIN_STD = 1e-4  # floor of the policy standard deviation (spec: 1e-3 or smaller)
+INIT_STD = 0.3  # initial policy standard deviation (the authors' code's, as its std head gives at 0)
+MIN_STD = 1e-4  # floor of the policy standard deviation (at most the authors' 1e-3)
 # softplus(raw + offset) + MIN_STD equals INIT_STD at raw = 0.
 _STD_OFFSET = math.log(math.expm1(INIT_STD - MIN_STD))
 ALL = slice(None)

@@ -1,4 +1,4 @@
-"""Critic targets: ordinary one-sample (Safe RL) and RAMU (spec deep.md, "RAMU critic targets").
+"""Critic targets: ordinary one-sample (Safe RL) and RAMU (docs/deep.md, *The algorithm as implemented*).
 
 RAMU target for a transition (s, a, r, c, s'_obs, done), n perturbed next states
     s'_j = s + (1 + x_j) (s'_obs - s),   x_j ~ U[-2 eps, 2 eps] i.i.d. per sample, transition, dimension,

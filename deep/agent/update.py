@@ -1,4 +1,4 @@
-"""One update of the CRPO + MPO learner with RAMU or ordinary critic targets (spec deep.md): pure.
+"""One update of the CRPO + MPO learner with RAMU or ordinary critic targets (docs/deep.md, *The algorithm as implemented*): pure.
 
 ``losses`` is a pure function of (networks, state tensors, batch, noise) that returns the summed loss
 of one update (critic, policy, Lagrange duals) and its diagnostics; ``sample_noise`` draws all of its

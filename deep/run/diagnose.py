@@ -1,6 +1,6 @@
 """CRPO's constraint estimate of a run's checkpoint, split by when each replay state was stored.
 
-CRPO (spec deep.md, "CRPO switching") takes the cost branch while its estimate, the mean over
+CRPO (docs/deep.md, *The algorithm as implemented*) takes the cost branch while its estimate, the mean over
 replay states and N target-policy actions of the target cost Q, exceeds the discounted budget d.
 The paper's buffer (1e6 slots) keeps every transition of a CPU-scale run, so the states of the
 first, violating steps stay in that mean for the whole run, whatever the policy does now. Split by

@@ -1,6 +1,6 @@
 """Training loop: the paper's schedule, CSV logs, atomic checkpoints and exact resume.
 
-Schedule (reference-code facts, spec deep.md): ``initial_steps`` (10,000) environment steps with the
+Schedule (the authors' code's facts, docs/deep.md, *The algorithm as implemented*): ``initial_steps`` (10,000) environment steps with the
 initial policy and no updates, then blocks of ``block`` (3,000) collected steps each followed by as
 many updates (1 update per environment step). Normalisers are merged after each block's collection.
 
@@ -10,7 +10,7 @@ progress, and the next episode's reset seed depends only on (seed, episode index
 networks, optimizer, duals, normalisers, replay buffer and RNG states continues the run exactly: on
 CPU a resumed run ends with bit-identical parameters to an uninterrupted one.
 
-Baselines (spec deep.md, "Baselines"): ``dr`` / ``dr-ood`` train the ``safe`` learner on envs that
+Baselines (docs/deep.md, *Baselines*): ``dr`` / ``dr-ood`` train the ``safe`` learner on envs that
 re-draw the task's ``dr_in`` / ``dr_out`` parameter uniformly at every reset (the draw comes from the
 env's generator, reseeded by each episode's reset seed, so resume stays exact); ``adv`` trains the
 ``safe`` learner on PR-MDP behaviour with an MPO adversary maximising cost (deep/agent/adversary.py).

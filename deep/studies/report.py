@@ -4,7 +4,7 @@ Reads every run with a completion marker (DIR/runs/*/done.json, see deep/studies
 (task, algorithm, seed, axis values) and its per-episode evaluation CSV (eval/evaluation.csv:
 parameter, value, episode, reward, cost, length), and for Figure 3 its training log episodes.csv.
 
-Aggregation (spec deep.md, "Evaluation protocol"); a *variant* is (task, algorithm, axis values):
+Aggregation (docs/deep.md, *`ramu evaluate RUN_DIR`*); a *variant* is (task, algorithm, axis values):
 1. per seed and test environment: mean total reward and mean total cost over that seed's episodes;
 2. per test environment: the mean of those over seeds (each seed weighs the same) and the standard
    error across seeds (figures shade mean +- half a standard error);
