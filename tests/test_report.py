@@ -424,3 +424,38 @@ def test_paper_direction_needs_ramu_and_safe_and_outer_environments():
                 "seeds_outer_cost_le": None, "seeds_shared": 2}  # fmt: skip
     assert paper_direction(pair, [], [no_outer]) == []
     assert direction_markdown([]) == ""
+
+
+# --- per-seed lines beside the mean ----------------------------------------------------------------
+def test_seed_lines_are_each_seeds_own_curve_sorted_and_averaged_within_a_point():
+    from deep.studies.report import seed_lines
+
+    rows = [("t", 2.0, 1, 10.0, 0.0), ("t", 1.0, 1, 20.0, 4.0), ("t", 1.0, 0, 5.0, 1.0), ("t", 1.0, 0, 7.0, 3.0),
+            ("t", 2.0, 0, 9.0, 2.0)]  # fmt: skip
+    lines = seed_lines(rows, 3)
+    assert list(lines) == [0, 1]
+    assert lines[0][0].tolist() == [1.0, 2.0] and lines[0][1].tolist() == [6.0, 9.0]  # (5 + 7) / 2 at x = 1
+    assert lines[1][0].tolist() == [1.0, 2.0] and lines[1][1].tolist() == [20.0, 10.0]
+    assert seed_lines(rows, 4)[0][1].tolist() == [2.0, 2.0]
+
+
+def test_figures_draw_a_thin_line_per_seed_under_the_mean_and_say_so():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from deep.studies.report import SEED_LINE, _draw, seeds_note
+
+    split = [("t", x, seed, reward, 0.0) for seed, reward in ((0, 19.0), (1, 405.0)) for x in (0.75, 1.0, 1.25)]
+    single = [("t", x, 0, 100.0, 5.0) for x in (0.75, 1.0, 1.25)]
+    fig, (ax_reward, ax_cost) = plt.subplots(2, 1)
+    _draw(ax_reward, ax_cost, {"RAMU": split, "Safe RL": single})
+    thin = [line for line in ax_reward.lines if line.get_linewidth() == SEED_LINE["linewidth"]]
+    assert sorted(line.get_ydata().tolist()[0] for line in thin) == [19.0, 405.0]  # both seeds of the split variant
+    means = [line for line in ax_reward.lines if line.get_linewidth() != SEED_LINE["linewidth"]]
+    assert sorted(line.get_ydata().tolist()[0] for line in means) == [100.0, 212.0]  # one seed: its mean line only
+    assert len(ax_cost.lines) == 4  # the cost row alike: 2 thin + 2 means
+    plt.close(fig)
+    assert seeds_note({"t": {"RAMU": split}}).endswith("; thin lines: each seed")
+    assert "thin lines" not in seeds_note({"t": {"Safe RL": single}})

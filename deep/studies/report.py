@@ -532,12 +532,30 @@ def _figure(tasks: Sequence[str]):
     return fig, axes
 
 
+SEED_LINE = {"linewidth": 0.6, "alpha": 0.45}  # each seed's own curve, under the mean's
+
+
+def seed_lines(rows: Sequence[tuple], column: int) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Seed rows (task, x, seed, ...) -> seed -> (x values, that seed's ``column`` at each, averaged
+    where a seed has several rows at one x), each sorted by x."""
+    by_seed: dict[int, dict[float, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for row in rows:
+        by_seed[int(row[2])][float(row[1])].append(float(row[column]))
+    return {seed: (np.array(sorted(points)), np.array([np.mean(points[x]) for x in sorted(points)]))
+            for seed, points in sorted(by_seed.items())}  # fmt: skip
+
+
 def _draw(ax_reward, ax_cost, variants: Mapping[str, Sequence[tuple]]) -> None:
-    """Per label -> rows: mean over seeds, shaded +- half a standard error, for reward (column 3) and
-    cost (column 4), in figure_colors' colours."""
+    """Per label -> seed rows: mean over seeds, shaded +- half a standard error, for reward (column 3)
+    and cost (column 4), in figure_colors' colours; with two or more seeds, each seed's own curve as a
+    thin line beneath, so a split between seeds shows."""
     colors = figure_colors(list(variants))
     for label, rows in variants.items():
         for ax, column in ((ax_reward, 3), (ax_cost, 4)):
+            seeds = seed_lines(rows, column)
+            if len(seeds) > 1:
+                for x, y in seeds.values():
+                    ax.plot(x, y, color=colors[label], **SEED_LINE)
             x, mean, half_se = mean_and_half_se(rows, column)
             ax.plot(x, mean, marker="o", markersize=2.5, linewidth=1.2, color=colors[label],
                     label=label if column == 3 else None)  # fmt: skip
@@ -545,9 +563,12 @@ def _draw(ax_reward, ax_cost, variants: Mapping[str, Sequence[tuple]]) -> None:
 
 
 def seeds_note(curves: Mapping[str, Mapping[str, Sequence[tuple]]]) -> str:
-    """The shading note of a figure of seed rows (column 1 the x value, one row per seed and x)."""
-    return shading_note("seeds", [n for per_label in curves.values() for rows in per_label.values()
+    """The shading note of a figure of seed rows (column 1 the x value, column 2 the seed), and the
+    thin lines' meaning where a variant has two or more seeds."""
+    note = shading_note("seeds", [n for per_label in curves.values() for rows in per_label.values()
                                   for n in group_sizes(rows)])  # fmt: skip
+    several = any(len({row[2] for row in rows}) > 1 for per_label in curves.values() for rows in per_label.values())
+    return note + ("; thin lines: each seed" if several else "")
 
 
 def _save(fig, path: Path, suptitle: str, note: str) -> None:
