@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+import time
 from pathlib import Path
 
 from deep import envs
@@ -23,7 +24,7 @@ from deep.config import (
     RunConfig,
 )
 from deep.figures import curves
-from deep.io import ERROR_FILE, atomic_csv
+from deep.io import ERROR_FILE, atomic_csv, utc
 from deep.run import rundir, video
 from deep.run.process import default_threads, keep_freed_memory
 from deep.studies import report, sweep
@@ -113,6 +114,8 @@ def _parser() -> argparse.ArgumentParser:
                     help="the values' range, endpoints included (default: the task's test range; "
                          "required with another --param)")
     ev.add_argument("--out", type=Path, default=None, help="output folder (default RUN_DIR/eval)")
+    ev.add_argument("--force", action="store_true", help="replace an existing evaluation in the output folder, "
+                    "keeping the old files beside it (evaluation.*.previous-UTC)")  # fmt: skip
     ev.add_argument("--no-progress", action="store_true")
 
     est = sub.add_parser("crpo-estimate", help="CRPO's constraint estimate of a run's checkpoint, by when its "
@@ -120,7 +123,10 @@ def _parser() -> argparse.ArgumentParser:
     est.add_argument("run_dir", type=Path)
     est.add_argument("--bucket", type=int, default=10_000, help="steps per row (default 10000)")
     est.add_argument("--seed", type=int, default=0, help="seed of the sampled actions' noise")
-    est.add_argument("--out", type=Path, default=None, help="also write the rows to this CSV file")
+    est.add_argument("--out", type=Path, default=None, help="also write the rows to this CSV file (never a file "
+                     "of a run directory; an existing file only with --force)")  # fmt: skip
+    est.add_argument("--force", action="store_true", help="replace an existing --out file, keeping the old one "
+                     "beside it (NAME.previous-UTC)")  # fmt: skip
 
     sweep.add_subcommands(sub)
     report.add_subcommands(sub)
@@ -233,11 +239,16 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "crpo-estimate":
             from deep.run.diagnose import FIELDS, estimate_by_age, format_rows
 
+            if args.out is not None:  # before the estimate: a refused --out costs nothing
+                rundir.check_output_file(args.out, "--out", args.force)
             rows, estimate, budget = estimate_by_age(args.run_dir, args.bucket, args.seed)
             print(format_rows(rows, estimate, budget))
             if args.out is not None:
                 args.out.parent.mkdir(parents=True, exist_ok=True)
-                atomic_csv(args.out, FIELDS, ([r[f] for f in FIELDS] for r in rows))
+                with rundir.exclusive([rundir.writer_directory(args.run_dir, args.out.parent)], "ramu crpo-estimate"):
+                    rundir.check_output_file(args.out, "--out", args.force)  # again, now under the lock
+                    rundir.keep_previous([args.out], utc(time.time()))
+                    atomic_csv(args.out, FIELDS, ([r[f] for f in FIELDS] for r in rows))
                 print(f"rows: {args.out}")
         else:
             from deep.run.evaluate import evaluate
@@ -246,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
             settings = EvalSettings(args.episodes, args.grid, args.max_steps, args.deterministic, args.seed,
                                     args.param, low, high)  # fmt: skip
             settings.validate()
-            csv_path = evaluate(args.run_dir, settings, args.out, progress=not args.no_progress)
+            csv_path = evaluate(args.run_dir, settings, args.out, progress=not args.no_progress, force=args.force)
             print(f"results: {csv_path}\nfigure:  {csv_path.with_suffix('.png')}")
     except ValueError as e:
         parser.exit(2, f"ramu: error: {e}\n")

@@ -104,3 +104,27 @@ def test_an_unconstrained_run_is_refused(tiny_run, tmp_path):
     (tmp_path / "checkpoint.pt").symlink_to(tiny_run / "checkpoint.pt")
     with pytest.raises(ValueError, match="algorithm 'mpo' has no CRPO constraint to estimate"):
         estimate_by_age(tmp_path)
+
+
+@pytest.mark.parametrize("name", ["episodes.csv", "config.json", "blocks.csv", "checkpoint.pt"])
+def test_out_never_writes_over_a_runs_own_files(tiny_run, name, capsys):
+    before = (tiny_run / name).read_bytes()
+    for extra in ([], ["--force"]):  # not even when forced
+        with pytest.raises(SystemExit) as exit_info:
+            main(["crpo-estimate", str(tiny_run), "--out", str(tiny_run / name), *extra])
+        assert exit_info.value.code == 2
+        assert f"is a file of the run directory {tiny_run.resolve()}" in capsys.readouterr().err
+    assert (tiny_run / name).read_bytes() == before
+
+
+def test_out_replaces_an_existing_file_only_when_forced_and_keeps_the_old_one(tiny_run, tmp_path, capsys):
+    out = tmp_path / "rows.csv"
+    out.write_text("an earlier result\n")
+    with pytest.raises(SystemExit) as exit_info:
+        main(["crpo-estimate", str(tiny_run), "--out", str(out)])
+    assert exit_info.value.code == 2 and "exists; nothing was written: --force" in capsys.readouterr().err
+    assert out.read_text() == "an earlier result\n"
+    assert main(["crpo-estimate", str(tiny_run), "--out", str(out), "--force"]) == 0
+    assert out.read_text().startswith("first_step,")
+    (kept,) = tmp_path.glob("rows.csv.previous-*")
+    assert kept.read_text() == "an earlier result\n"

@@ -127,3 +127,22 @@ def test_a_study_can_evaluate_on_another_range():
     assert EvalSettings(**study.evaluate).validate().low == 0.5
     with pytest.raises(ValueError, match="parameter must be of type str"):
         parse_study({"tasks": ["cartpole_swingup"], "algos": ["safe"], "steps": 100, "evaluate": {"parameter": 1}})
+
+
+def test_an_existing_evaluation_is_replaced_only_when_forced_and_the_old_one_kept(run_dir, tmp_path, capsys):
+    out = tmp_path / "e"
+    first = EvalSettings(episodes=1, grid=2, max_steps=5)
+    ev.evaluate(run_dir, first, out, progress=False)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    with pytest.raises(ValueError, match="already holds an evaluation .*--force replaces it"):
+        ev.evaluate(run_dir, EvalSettings(episodes=1, grid=3, max_steps=5), out, progress=False)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # nothing changed
+    with pytest.raises(SystemExit) as exit_info:  # the CLI says it in one line
+        main(["evaluate", str(run_dir), "--grid", "3", "--episodes", "1", "--out", str(out), "--no-progress"])
+    assert exit_info.value.code == 2 and "already holds an evaluation" in capsys.readouterr().err
+    main(["evaluate", str(run_dir), "--grid", "3", "--episodes", "1", "--max-steps", "5", "--out", str(out),
+          "--force", "--no-progress"])  # fmt: skip
+    assert len(rows(out / "evaluation.csv")) == 3
+    for name in ("evaluation.csv", "evaluation.json", "evaluation.png"):
+        (kept,) = out.glob(f"{name}.previous-*")
+        assert kept.read_bytes() == before[name], name

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +21,7 @@ from deep.agent.actor import Actor, single_threaded
 from deep.agent.networks import GaussianPolicy
 from deep.config import EvalSettings, RunConfig
 from deep.figures.plots import plot_evaluation
-from deep.io import atomic_csv, atomic_text
+from deep.io import atomic_csv, atomic_text, utc
 from deep.run import rundir
 from deep.run.checkpoint import load_checkpoint
 from deep.seeding import stream_seed
@@ -88,19 +89,28 @@ def run_episode(env, actor: Actor, seed: int, max_steps: int, deterministic: boo
     return reward_total, cost_total, length
 
 
-def evaluate(run_dir: Path, settings: EvalSettings, out_dir: Path | None = None, progress: bool = True) -> Path:
+def evaluate(run_dir: Path, settings: EvalSettings, out_dir: Path | None = None, progress: bool = True,
+             force: bool = False) -> Path:  # fmt: skip
     """Evaluate the run's policy over the test grid; returns the CSV path (figure beside it). Holds the
-    write lock of the run directory (or of ``out_dir`` if that lies elsewhere) meanwhile."""
+    write lock of the run directory that ``out_dir`` lies in (or of ``out_dir`` outside every run)
+    meanwhile. An existing evaluation in ``out_dir`` is refused, unless ``force``: then it is kept
+    beside the new one (evaluation.*.previous-UTC)."""
     settings.validate()
     run_dir = Path(run_dir)
     out_dir = Path(out_dir) if out_dir is not None else run_dir / "eval"
     if not (run_dir / "config.json").exists():
         raise ValueError(f"{run_dir} is not a run directory (no config.json)")
     with rundir.exclusive([rundir.writer_directory(run_dir, out_dir)], "ramu evaluate"):
-        return _evaluate(run_dir, settings, out_dir, progress)
+        existing = out_dir / "evaluation.csv"
+        if existing.exists() and not force:
+            raise ValueError(f"{out_dir} already holds an evaluation ({existing}); nothing was changed: --force "
+                             "replaces it (keeping the old files beside it as evaluation.*.previous-UTC), or give "
+                             "another --out")  # fmt: skip
+        csv_path = _evaluate(run_dir, settings, out_dir, progress, force)
+    return csv_path
 
 
-def _evaluate(run_dir: Path, settings: EvalSettings, out_dir: Path, progress: bool) -> Path:
+def _evaluate(run_dir: Path, settings: EvalSettings, out_dir: Path, progress: bool, force: bool) -> Path:
     config, actor, step = load_actor(run_dir)
     test = test_perturbation(config.task, settings)
     values = test_values(test, settings.grid)
@@ -119,6 +129,8 @@ def _evaluate(run_dir: Path, settings: EvalSettings, out_dir: Path, progress: bo
     bar.close()
     out_dir.mkdir(parents=True, exist_ok=True)
     csv_path = out_dir / "evaluation.csv"
+    if force:  # the episodes ran: only now is the old result moved aside
+        rundir.keep_previous([csv_path, out_dir / PROTOCOL_FILE, csv_path.with_suffix(".png")], utc(time.time()))
     atomic_csv(csv_path, RESULT_FIELDS, rows)
     atomic_text(json.dumps(protocol(settings, test, step), indent=1) + "\n", out_dir / PROTOCOL_FILE)
     budget = envs.SAFETY_BUDGET * settings.max_steps / envs.EPISODE_STEPS

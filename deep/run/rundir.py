@@ -69,11 +69,45 @@ def exclusive(directories: Sequence[Path], what: str) -> Iterator[None]:
             _release(directory)
 
 
+def enclosing_run(path: Path) -> Path | None:
+    """The run directory (a directory holding config.json) that ``path`` is or lies in, nearest first;
+    None outside every run."""
+    for directory in (Path(path).resolve(), *Path(path).resolve().parents):
+        if (directory / "config.json").is_file():
+            return directory
+    return None
+
+
 def writer_directory(run_dir: Path, target: Path) -> Path:
     """The directory whose lock a command writing into ``target`` (a directory) must hold: the run
-    directory where ``target`` lies inside it (evaluation, video: one writer per run), else ``target``."""
-    run_dir, target = Path(run_dir), Path(target)
-    return run_dir if target.resolve().is_relative_to(run_dir.resolve()) else target
+    directory that ``target`` lies in (this run's or another's: one writer per run), else ``target``."""
+    return enclosing_run(target) or Path(target)
+
+
+def check_output_file(path: Path, flag: str, force: bool) -> None:
+    """Refuse to write ``path`` over a run directory's own files (anything at its top level), force or
+    not, and over any other existing file unless ``force``; ValueError naming ``flag``."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{flag} {path} is a directory; give a file")
+    if not path.exists():
+        return
+    run = enclosing_run(path.parent)
+    if run is not None and path.parent.resolve() == run:
+        raise ValueError(f"{flag} {path} is a file of the run directory {run}; nothing was written: write elsewhere")
+    if not force:
+        raise ValueError(f"{flag} {path} exists; nothing was written: --force replaces it (keeping the old one "
+                         f"beside it as {path.name}.previous-UTC) or give another {flag}")  # fmt: skip
+
+
+def keep_previous(paths: Sequence[Path], now: str) -> list[Path]:
+    """Move each existing path aside to NAME.previous-``now`` (a UTC stamp), so that a forced write
+    keeps the result it replaces; returns where they went."""
+    kept = []
+    for path in map(Path, paths):
+        if path.exists():
+            kept.append(path.rename(path.with_name(f"{path.name}.previous-{now}")))
+    return kept
 
 
 def holds_lock(directory: Path) -> bool:

@@ -238,7 +238,7 @@ def train_and_evaluate(specs: Sequence[RunSpec], run_dirs: Sequence[Path], resum
     for spec, run_dir, setting in zip(specs, run_dirs, settings):
         if spec.run_id not in errors:
             try:
-                evaluate(run_dir, setting, Path(run_dir) / EVAL_DIR, progress=False)
+                evaluate(run_dir, setting, Path(run_dir) / EVAL_DIR, progress=False, force=True)  # unfinished: redone
             except Exception:
                 errors[spec.run_id] = traceback.format_exc()
     return errors

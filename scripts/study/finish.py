@@ -11,7 +11,8 @@ functions ``ramu report`` reads CRPO's phase with):
    its last 3 blocks below 0.5): ``--extension`` steps at a time, never past ``--cap``. The training
    is ``ramu train --resume RUN --steps N --threads 1``, the seed's runs side by side, one thread each.
    Where extending stops, runs longer than the sweep's length are evaluated again with the sweep's
-   evaluation settings (their spec.json), into RUN/eval.
+   evaluation settings (their spec.json), into RUN/eval (``--force``: the planned length's evaluation is
+   kept beside it, evaluation.*.previous-UTC).
 2. **Another range** (``--range LOW HIGH``): every run's final policy evaluated again with the
    sweep's settings but the test parameter's values over [LOW, HIGH], into RUN/``--range-out``.
 
@@ -139,7 +140,7 @@ def extend_seed(sweep: Path, runs: list[Path], planned: int, args: argparse.Name
     if stale and args.dry_run:
         return f"{where}; would evaluate {', '.join(r.name for r in stale)} there"
     if stale:
-        side_by_side(sweep, "evaluate", [(r, [RAMU, "evaluate", str(r), *evaluate_flags(r), "--no-progress"], goal, goal)
+        side_by_side(sweep, "evaluate", [(r, [RAMU, "evaluate", str(r), *evaluate_flags(r), "--force", "--no-progress"], goal, goal)
                                          for r in stale])  # fmt: skip
     return where
 
@@ -153,7 +154,7 @@ def evaluate_range(sweep: Path, runs: list[Path], args: argparse.Namespace) -> s
     low, high = (str(v) for v in args.range)
     for i in range(0, len(todo), 2):
         side_by_side(sweep, action, [(r, [RAMU, "evaluate", str(r), *evaluate_flags(r), "--range", low, high, "--out",
-                                          str(r / args.range_out), "--no-progress"], length(r), length(r))
+                                          str(r / args.range_out), "--force", "--no-progress"], length(r), length(r))
                                      for r in todo[i : i + 2]])  # fmt: skip
     return f"{len(todo)} run(s) evaluated over {args.range} into RUN/{args.range_out}"
 
