@@ -99,15 +99,18 @@ def _parser() -> argparse.ArgumentParser:
                        "'ramu[tensorboard]'); with --resume, turns them on for the rest of the run")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
 
-    ev = sub.add_parser("evaluate", help="evaluate a run on the task's test grid (or any parameter and range)",
-                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ev = sub.add_parser("evaluate", help="evaluate a run on the task's test grid (or any parameter and range)")
     ev_default = EvalSettings()
     ev.add_argument("run_dir", type=Path)
-    ev.add_argument("--episodes", type=int, default=ev_default.episodes, help="episodes per test environment")
+    ev.add_argument("--episodes", type=int, default=ev_default.episodes,
+                    help=f"episodes per test environment (default {ev_default.episodes})")
     ev.add_argument("--deterministic", action="store_true", help="mean action instead of sampling")
-    ev.add_argument("--grid", type=int, default=ev_default.grid, help="test environments (21 in the paper)")
-    ev.add_argument("--max-steps", type=int, default=ev_default.max_steps, help="episode length cap")
-    ev.add_argument("--seed", type=int, default=ev_default.seed, help="seed of the evaluation episodes")
+    ev.add_argument("--grid", type=int, default=ev_default.grid,
+                    help=f"test environments (default {ev_default.grid}, the paper's)")
+    ev.add_argument("--max-steps", type=int, default=ev_default.max_steps,
+                    help=f"episode length cap (default {ev_default.max_steps})")
+    ev.add_argument("--seed", type=int, default=ev_default.seed,
+                    help=f"seed of the evaluation episodes (default {ev_default.seed})")
     ev.add_argument("--param", default=None, metavar="NAME",
                     help="the perturbed model parameter, e.g. pole_mass (default: the task's test parameter)")
     ev.add_argument("--range", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
