@@ -459,3 +459,36 @@ def test_figures_draw_a_thin_line_per_seed_under_the_mean_and_say_so():
     plt.close(fig)
     assert seeds_note({"t": {"RAMU": split}}).endswith("; thin lines: each seed")
     assert "thin lines" not in seeds_note({"t": {"Safe RL": single}})
+
+
+# --- evaluations under another protocol or of another policy -----------------------------------------
+def protocol_record(**changes) -> dict:
+    """evaluation.json as `ramu evaluate` writes it for the study's settings below, at step 10."""
+    record = {"episodes": 2, "grid": 21, "max_steps": 1000, "deterministic": False, "seed": 0,
+              "parameter": "pole_length", "low": 0.75, "high": 1.25, "nominal": 1.0, "policy_step": 10}  # fmt: skip
+    return {**record, **changes}
+
+
+def test_evaluation_mismatch_names_each_difference_from_the_studys_protocol():
+    from deep.studies.report import evaluation_mismatch
+
+    asked = {"episodes": 2}
+    assert evaluation_mismatch(protocol_record(), asked, TASK, 10) == []
+    assert evaluation_mismatch(protocol_record(grid=1, low=0.5), asked, TASK, 10) == [
+        "grid 1 (the study's: 21)", "low 0.5 (the study's: 0.75)"]
+    assert evaluation_mismatch(protocol_record(), asked, TASK, 19) == ["the policy of step 10 (the run's length: 19)"]
+    assert evaluation_mismatch(protocol_record(episodes=10), {}, TASK, 10) == []  # the default is 10
+
+
+def test_a_run_evaluated_otherwise_than_its_study_is_refused_not_averaged(tmp_path):
+    study = {"tasks": [TASK], "algos": ["safe", "ramu"], "seeds": [0, 1], "steps": 10, "evaluate": {"episodes": 2}}
+    make_sweep(tmp_path, study, lambda spec: (EPISODES[(spec.algo, spec.seed)], [(1.0, 0.0)]))
+    for run in (tmp_path / "runs").iterdir():
+        (run / "eval" / "evaluation.json").write_text(json.dumps(protocol_record()))
+    report([tmp_path])  # every protocol matches
+    shortened = tmp_path / "runs" / "cartpole_swingup__ramu__seed1"
+    (shortened / "eval" / "evaluation.json").write_text(json.dumps(protocol_record(episodes=1, grid=3)))
+    with pytest.raises(ValueError, match=r"cartpole_swingup__ramu__seed1: evaluated with episodes 1 \(the study's: 2\); "
+                                         r"grid 3 \(the study's: 21\)"):
+        report([tmp_path], tmp_path / "again")
+    assert not (tmp_path / "again" / "summary.md").exists()

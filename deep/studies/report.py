@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import math
 import shutil
 import sys
@@ -51,7 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from deep import envs
-from deep.config import ALGORITHMS, RunConfig, discounted_budget
+from deep.config import ALGORITHMS, EvalSettings, RunConfig, discounted_budget
 from deep.figures.curves import budget_for, read_training
 from deep.figures.plots import (
     COST_LABEL,
@@ -93,7 +94,9 @@ CURVE_BINS = 50  # training-curve points per run (Figure 3, learning curves)
 LEARNING_CURVES = "learning_curves"  # every variant's training curve, one column per task
 CRPO_PHASE = "crpo_phase"  # the constrained variants' CRPO estimate and objective per update block
 # What a run directory needs for the report and for people reading it later; small (~20 KB a run).
-RUN_FILES = ("spec.json", DONE_FILE, "config.json", "episodes.csv", "blocks.csv", "eval/evaluation.csv")
+RUN_FILES = ("spec.json", DONE_FILE, "config.json", "episodes.csv", "blocks.csv", "eval/evaluation.csv",
+             "eval/evaluation.json")  # the last: the protocol it ran (runs evaluated since it was recorded)
+PROTOCOL_FIELDS = ("episodes", "grid", "max_steps", "deterministic", "seed", "parameter", "low", "high")
 
 Variant = tuple[str, str, tuple]  # (task, algo, ((axis, value), ...))
 # The parts of the test grid the analysis averages over, and their names in its tables.
@@ -757,21 +760,49 @@ def crpo_budget(config: RunConfig) -> float:
     return discounted_budget(envs.SAFETY_BUDGET, envs.EPISODE_STEPS, config.hyperparameters().gamma)
 
 
+def evaluation_mismatch(recorded: Mapping, study_settings: Mapping, task: str, steps: int) -> list[str]:
+    """What differs between an evaluation's recorded protocol (evaluation.json) and the one its study
+    asks for (``study_settings``, EvalSettings' fields, unset ones at their defaults, the parameter and
+    range at the task's test ones), and whether it evaluated the policy at the run's length ``steps``."""
+    test = envs.TASKS[task].test
+    defaults = {f.name: f.default for f in dataclasses.fields(EvalSettings)}
+    asked = {**defaults, **study_settings}
+    asked = {**asked, "parameter": asked["parameter"] or test.parameter,
+             "low": test.low if asked["low"] is None else asked["low"],
+             "high": test.high if asked["high"] is None else asked["high"]}  # fmt: skip
+    found = [f"{name} {recorded.get(name)!r} (the study's: {asked[name]!r})" for name in PROTOCOL_FIELDS
+             if recorded.get(name) != asked[name]]  # fmt: skip
+    if recorded.get("policy_step") != steps:
+        found.append(f"the policy of step {recorded.get('policy_step')} (the run's length: {steps})")
+    return found
+
+
 def load_results(sweep_dirs: Sequence[Path]) -> list[RunResult]:
-    """Every finished run under the sweep directories."""
-    results = []
+    """Every finished run under the sweep directories. ValueError, naming each, if a run's evaluation
+    records another protocol than its study's, or another policy than the run's last (evaluated before
+    an extension): such runs are never averaged with the others."""
+    results, mismatched = [], []
     for sweep_dir in sweep_dirs:
         for marker in sorted(Path(sweep_dir).glob(f"runs/*/{DONE_FILE}")):
             done = read_json(marker)
             spec = RunSpec.from_identity(done["spec"])
             run_dir = marker.parent
             config = read_config(run_dir)  # its steps: the study's, or more for a run extended after it
+            steps = config.steps if config else int(spec.train["steps"])
+            protocol = read_json(run_dir / Path(done["evaluation"]).with_suffix(".json"))
+            if protocol is not None:
+                if why := evaluation_mismatch(protocol, spec.evaluate, spec.task, steps):
+                    mismatched.append(f"{run_dir}: evaluated with {'; '.join(why)}")
             results.append(RunResult(
                 spec.run_id, spec.task, spec.algo, spec.seed, tuple(spec.axes.items()),
                 budget_for(spec.evaluate.get("max_steps", envs.EPISODE_STEPS)),
-                read_evaluation(run_dir / done["evaluation"]), config.steps if config else int(spec.train["steps"]),
+                read_evaluation(run_dir / done["evaluation"]), steps,
                 run_dir, read_blocks(run_dir), crpo_budget(config) if config else None,
             ))  # fmt: skip
+    if mismatched:
+        raise ValueError("runs evaluated otherwise than their study asks, not reported with the others:\n  "
+                         + "\n  ".join(mismatched) + "\nre-evaluate each with its study's settings (ramu evaluate RUN "
+                         "--force ...), or report it apart")  # fmt: skip
     return results
 
 
