@@ -77,7 +77,8 @@ def _parser() -> argparse.ArgumentParser:
                        help=f"softplus-raw initial covariance-KL multiplier of the M-step (Acme's: "
                        f"{RunConfig.init_log_alpha_std})")  # fmt: skip
     small.add_argument("--episode-steps", type=int, help=f"time limit per episode ({d('episode_steps')}, at most)")
-    small.add_argument("--threads", type=int, help="torch CPU threads (default torch's; may change on --resume)")
+    small.add_argument("--threads", type=int, help="torch CPU threads (default: the CPUs this process may use minus "
+                       "those other processes keep busy, at least 1; may change on --resume)")  # fmt: skip
     small.add_argument("--compile", action="store_true", default=None,
                        help="torch.compile the update (~30-40 s once, then ~1.3x faster updates on CPU)")
     speed = train.add_argument_group("speed options that change the numbers (recorded in config.json)")
