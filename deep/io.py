@@ -99,6 +99,20 @@ def atomic_csv(path: Path, header: Sequence[str], rows: Iterable[Sequence]) -> N
     atomic_write(path, write)
 
 
+def append_row(path: Path, fields: Sequence[str], row: dict) -> None:
+    """Append ``row`` (by name; missing fields empty) to the CSV log at ``path``, its header first if the
+    file is new, flushed to disk: a log of a few rows, each one short durable append."""
+    path = Path(path)
+    new = not path.exists()
+    with open(path, "a", newline="") as f:
+        writer = csv.DictWriter(f, fields)
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
+        f.flush()
+        os.fsync(f.fileno())
+
+
 class CsvLog:
     """Append-only CSV, flushed after every row. ``truncate_to`` restores the size recorded in a
     checkpoint, dropping rows a killed run wrote after it.

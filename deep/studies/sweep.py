@@ -59,7 +59,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from deep.config import EvalSettings, RunConfig
-from deep.io import ERROR_FILE, UTC_FORMAT, atomic_text, utc, write_error
+from deep.io import ERROR_FILE, UTC_FORMAT, append_row, atomic_text, utc, write_error
 from deep.run import hardware, rundir
 from deep.run.process import busy_cpus, keep_freed_memory, threads_for, usable_cpus
 from deep.studies.study import Resources, RunSpec, Study, load_study, select, shipped_studies
@@ -553,16 +553,8 @@ def read_parts(out: Path) -> list[dict]:
 
 
 def append_part(out: Path, row: dict) -> None:
-    """One row of DIR/parts.csv, flushed to disk (a log: each row is one short append)."""
-    path = Path(out) / PARTS_FILE
-    new = not path.exists()
-    with open(path, "a", newline="") as f:
-        writer = csv.DictWriter(f, PART_FIELDS)
-        if new:
-            writer.writeheader()
-        writer.writerow(row)
-        f.flush()
-        os.fsync(f.fileno())
+    """One row of DIR/parts.csv, flushed to disk."""
+    append_row(Path(out) / PARTS_FILE, PART_FIELDS, row)
 
 
 def close_killed_parts(out: Path) -> None:

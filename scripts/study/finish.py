@@ -37,6 +37,7 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+from deep.io import append_row
 from deep.run.hardware import cpu
 from deep.studies.report import PAST_EARLY_PHASE, crpo_tail, read_blocks
 from deep.studies.sweep import checkpoint_step
@@ -92,13 +93,7 @@ def side_by_side(sweep: Path, action: str, jobs: list[tuple[Path, list[str], int
         rc = proc.wait()
         cpu_name = os.environ.get("STUDY_CPU") or cpu()[0]
         row = dict(zip(COLUMNS, (run.name, action, lo, hi, start, utc(), round(time.time() - t0), rc, commit, cpu_name)))
-        path = sweep / LOG
-        new = not path.exists()
-        with open(path, "a", newline="") as f:
-            writer = csv.DictWriter(f, COLUMNS)
-            if new:
-                writer.writeheader()
-            writer.writerow(row)
+        append_row(sweep / LOG, COLUMNS, row)
         print(f"finish: {action} {run.name} {lo} -> {hi}: exit {rc} after {row['wall_s']} s", flush=True)
         if rc != 0:
             failed.append(f"{run.name} ({logs / f'{run.name}.{action}.log'})")
