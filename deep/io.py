@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import errno
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -153,3 +154,61 @@ class CsvLog:
 
     def close(self) -> None:
         self.file.close()
+
+
+def number(cell: str) -> float:
+    """A CSV cell that must hold a finite number."""
+    value = float(cell)
+    if not math.isfinite(value):
+        raise ValueError("not a finite number")
+    return value
+
+
+def integer(cell: str) -> int:
+    """A CSV cell that must hold a whole number."""
+    return int(cell)
+
+
+def optional_number(cell: str) -> float | None:
+    """A CSV cell that is empty (None) or holds a finite number (blocks.csv's metrics before updates)."""
+    return None if cell == "" else number(cell)
+
+
+def text(cell: str) -> str:
+    return cell
+
+
+def read_csv(path: Path, columns: dict[str, Callable[[str], object]]) -> list[dict]:
+    """The rows of the CSV log at ``path``, each of ``columns`` converted by its function (other columns
+    are left out). ValueError naming the file, and the line where it applies, for a missing file or
+    column, a last row cut short (a killed write leaves no line end), a row with another number of
+    cells than the header, or a cell its converter refuses: a damaged log is never read as numbers."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise ValueError(f"{path} is missing") from None
+    if not raw:
+        raise ValueError(f"{path} is empty (not even a header)")
+    if not raw.endswith(b"\n"):
+        last = raw.count(b"\n") + 1
+        raise ValueError(f"{path} line {last}: the last row is cut short (no line end)")
+    lines = csv.reader(raw.decode().splitlines())
+    header = next(lines)
+    absent = [c for c in columns if c not in header]
+    if absent:
+        raise ValueError(f"{path} has no column {', '.join(absent)} (its header: {','.join(header)})")
+    where = {c: header.index(c) for c in columns}
+    rows = []
+    for line, cells in enumerate(lines, start=2):
+        if len(cells) != len(header):
+            raise ValueError(f"{path} line {line}: {len(cells)} cells, the header has {len(header)}")
+        row = {}
+        for column, convert in columns.items():
+            try:
+                row[column] = convert(cells[where[column]])
+            except ValueError as e:
+                raise ValueError(f"{path} line {line}: {column} {cells[where[column]]!r} is not valid "
+                                 f"({e})") from None  # fmt: skip
+        rows.append(row)
+    return rows

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 
 import pytest
 
@@ -23,10 +24,10 @@ from deep.studies.report import (
     normalized_reward,
     paper_direction,
     percent_safe,
+    read_blocks,
     region_values,
     report,
     training_curves,
-    update_blocks,
 )
 from deep.studies.study import parse_study
 from deep.studies.sweep import EachRun, sweep
@@ -315,14 +316,14 @@ def test_regions_of_the_papers_cartpole_grid():
     assert region_values("walker_run", [0.1, 0.2, 0.3, 0.45])["outer"] == (0.1, 0.45)  # DR range [0.2, 0.4]
 
 
-def test_crpo_tail_and_mean_and_se_arithmetic():
-    raw = [{"step": str(1000 * k), "updates": str(u), "cost_branch": str(b), "constraint_estimate": str(e)}
-           for k, (u, b, e) in enumerate(BLOCKS)]  # fmt: skip
-    rows = update_blocks(raw)
+def test_crpo_tail_and_mean_and_se_arithmetic(tmp_path):
+    write_blocks(tmp_path, BLOCKS)
+    rows = read_blocks(tmp_path)
     assert len(rows) == 4  # the initial steps' row (no updates, empty cells) is not an update block
     assert crpo_tail(rows) == pytest.approx(TAIL)
     assert crpo_tail(rows, n=1) == pytest.approx((0.75, 9.0))
-    assert crpo_tail(update_blocks(raw[:1])) is None and crpo_tail(()) is None
+    write_blocks(tmp_path, BLOCKS[:1])
+    assert crpo_tail(read_blocks(tmp_path)) is None and crpo_tail(()) is None
     assert mean_and_se([1.0, 3.0]) == pytest.approx((2.0, 1.0))  # sd sqrt(2), / sqrt(2)
     assert mean_and_se([4.0]) == (4.0, None)
     assert mean_and_se([1.0, None]) == (None, None) and mean_and_se([]) == (None, None)
@@ -480,15 +481,118 @@ def test_evaluation_mismatch_names_each_difference_from_the_studys_protocol():
     assert evaluation_mismatch(protocol_record(episodes=10), {}, TASK, 10) == []  # the default is 10
 
 
-def test_a_run_evaluated_otherwise_than_its_study_is_refused_not_averaged(tmp_path):
+def test_a_run_evaluated_otherwise_than_its_study_is_named_not_averaged(tmp_path, capsys):
     study = {"tasks": [TASK], "algos": ["safe", "ramu"], "seeds": [0, 1], "steps": 10, "evaluate": {"episodes": 2}}
     make_sweep(tmp_path, study, lambda spec: (EPISODES[(spec.algo, spec.seed)], [(1.0, 0.0)]))
     for run in (tmp_path / "runs").iterdir():
         (run / "eval" / "evaluation.json").write_text(json.dumps(protocol_record()))
-    report([tmp_path])  # every protocol matches
+    assert report([tmp_path])["missing"] == []  # every protocol matches
     shortened = tmp_path / "runs" / "cartpole_swingup__ramu__seed1"
     (shortened / "eval" / "evaluation.json").write_text(json.dumps(protocol_record(episodes=1, grid=3)))
-    with pytest.raises(ValueError, match=r"cartpole_swingup__ramu__seed1: evaluated with episodes 1 \(the study's: 2\); "
-                                         r"grid 3 \(the study's: 21\)"):
-        report([tmp_path], tmp_path / "again")
-    assert not (tmp_path / "again" / "summary.md").exists()
+    assert main([str(tmp_path), "--out", str(tmp_path / "again")]) == 1
+    err = capsys.readouterr().err
+    assert re.search(r"cartpole_swingup__ramu__seed1: not averaged, evaluated with episodes 1 \(the study's: 2\); "
+                     r"grid 3 \(the study's: 21\)", err)  # fmt: skip
+    for name in ("summary.md", "analysis.md"):
+        assert "cartpole_swingup__ramu__seed1: not averaged" in (tmp_path / "again" / name).read_text()
+    assert read_summary(tmp_path / "again" / "summary.csv")["ramu"]["seeds"] == "1"
+
+
+# --- what a report writes over, and the holes it names -----------------------------------------------
+SMALL = {"tasks": [TASK], "algos": ["safe"], "seeds": [0], "steps": 10}
+
+
+def small_sweep(path, study=SMALL):
+    return make_sweep(path, study, lambda spec: (EPISODES[("safe", 0)], [(1.0, 0.0)]))
+
+
+def test_with_runs_never_copies_over_another_sweeps_runs(tmp_path):
+    a = small_sweep(tmp_path / "a")
+    b = small_sweep(tmp_path / "b", {**SMALL, "seeds": [0, 1], "name": "other"})
+    interrupted = b / "runs" / "cartpole_swingup__safe__seed1"
+    (interrupted / "done.json").unlink()  # b's seed 1 is resumable, its seed 0 keeps its policy
+    (interrupted / "checkpoint.pt").write_bytes(b"resumable")
+    (b / "runs" / "cartpole_swingup__safe__seed0" / "policy.pt").write_bytes(b"policy")
+    before = {p: p.read_bytes() for p in b.rglob("*") if p.is_file() and p.name != ".lock"}
+    for force in ([], ["--force"]):
+        with pytest.raises(SystemExit):
+            main([str(a), "--with-runs", "--out", str(b), *force])
+    assert {p: p.read_bytes() for p in b.rglob("*") if p.is_file() and p.name != ".lock"} == before
+
+
+def test_a_report_of_other_studies_is_replaced_only_when_forced_and_kept_aside(tmp_path, capsys):
+    a = small_sweep(tmp_path / "a")
+    b = small_sweep(tmp_path / "b", {**SMALL, "name": "other"})
+    out = tmp_path / "committed"
+    assert main([str(a), "--with-runs", "--out", str(out)]) == 0
+    assert json.loads((out / "report.json").read_text())["studies"] == [json.loads((a / "study.json").read_text())["name"]]
+    assert main([str(a), "--with-runs", "--out", str(out)]) == 0  # the same study again: rewritten
+    summary = (out / "summary.md").read_text()
+    with pytest.raises(SystemExit):
+        main([str(b), "--with-runs", "--out", str(out)])
+    assert "holds the report of study" in capsys.readouterr().err and (out / "summary.md").read_text() == summary
+    assert main([str(b), "--with-runs", "--out", str(out), "--force"]) == 0
+    kept = sorted(p.name for p in out.iterdir() if ".previous-" in p.name)
+    assert [k.split(".previous-")[0] for k in kept] == sorted(
+        ["analysis.csv", "analysis.md", "comparison.csv", "report.json", "runs", "study.json", "summary.csv",
+         "summary.md", "parts.csv", "learning_curves.png"])  # fmt: skip
+    assert json.loads((out / "study.json").read_text())["name"] == "other"
+
+
+def test_a_report_never_writes_into_a_run_directory(tmp_path, capsys):
+    a = small_sweep(tmp_path / "a")
+    run = a / "runs" / "cartpole_swingup__safe__seed0"
+    # what makes a folder a run directory
+    (run / "config.json").write_text(json.dumps(RunConfig(task=TASK, algo="safe", steps=10).record()))
+    with pytest.raises(SystemExit):
+        main([str(a), "--out", str(run / "report")])
+    assert "lies in the run directory" in capsys.readouterr().err and not (run / "report").exists()
+
+
+def test_the_report_names_failed_unfinished_and_unlisted_runs_and_exits_non_zero(tmp_path, capsys):
+    a = small_sweep(tmp_path, {**SMALL, "seeds": [0, 1, 2]})
+    (a / "runs" / "cartpole_swingup__safe__seed1" / "done.json").unlink()
+    (a / "runs" / "cartpole_swingup__safe__seed2" / "done.json").unlink()
+    (a / "runs" / "cartpole_swingup__safe__seed2" / "error.json").write_text(json.dumps({"error": "boom\nlast line"}))
+    assert main([str(a)]) == 1
+    for name in ("summary.md", "analysis.md"):
+        text = (a / "report" / name).read_text()
+        assert "cartpole_swingup__safe__seed1: unfinished (interrupted)" in text
+        assert "cartpole_swingup__safe__seed2: failed (last line;" in text
+    (a / "study.json").unlink()  # the unfinished runs stay visible
+    assert main([str(a), "--out", str(tmp_path / "again")]) == 1
+    err = capsys.readouterr().err
+    assert "no study.json" in err and "cartpole_swingup__safe__seed1: unfinished" in err
+    assert main([str(a), "--out", str(tmp_path / "third"), "--allow-missing"]) == 0
+
+
+@pytest.mark.parametrize("damage, message", [
+    (lambda t: t.replace("1000\n", "1000\nnot,a,row\n", 1), r"line 3: 3 cells, the header has 6"),
+    (lambda t: t.rstrip("\n")[:-1], r"line \d+: the last row is cut short"),
+    (lambda t: t.replace(",100,50,", ",nan,50,", 1), r"line 2: reward 'nan' is not valid"),
+    (lambda t: t.splitlines()[0] + "\n", r"holds no episode"),
+    (lambda t: "", r"is empty"),
+])  # fmt: skip
+def test_a_damaged_evaluation_is_refused_naming_file_and_line(tmp_path, capsys, damage, message):
+    a = small_sweep(tmp_path)
+    path = a / "runs" / "cartpole_swingup__safe__seed0" / "eval" / "evaluation.csv"
+    path.write_text(damage(path.read_text()), newline="")
+    with pytest.raises(SystemExit):
+        main([str(a)])
+    err = capsys.readouterr().err
+    assert str(path) in err and re.search(message, err), err
+
+
+def test_damaged_training_logs_and_completion_records_are_refused_by_name(tmp_path, capsys):
+    a = small_sweep(tmp_path)
+    run = a / "runs" / "cartpole_swingup__safe__seed0"
+    write_blocks(run, BLOCKS)
+    (run / "blocks.csv").write_text((run / "blocks.csv").read_text() + "junk,3000,1,1\n")
+    with pytest.raises(SystemExit):
+        main([str(a)])
+    assert re.search(r"blocks.csv line 7: step 'junk' is not valid", capsys.readouterr().err)
+    write_blocks(run, BLOCKS)
+    (run / "done.json").write_text("")
+    with pytest.raises(SystemExit):
+        main([str(a)])
+    assert re.search(r"done.json is not valid JSON", capsys.readouterr().err)

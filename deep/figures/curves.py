@@ -9,7 +9,6 @@ across-seed learning curves of a sweep's variants (deep/studies/report.py); this
 from __future__ import annotations
 
 import argparse
-import csv
 import math
 import time
 from collections.abc import Mapping, Sequence
@@ -28,7 +27,7 @@ from deep.figures.plots import (  # pyplot, with deep.figures.plots' Agg backend
     label_steps_axis,
     plt,
 )
-from deep.io import atomic_write
+from deep.io import atomic_write, integer, number, read_csv
 
 SMOOTH_EPISODES = 10  # trailing window of the smoothed curve
 PLOT_EVERY_SECONDS = 30.0  # training.png is redrawn at a block end at most this often (and at the end)
@@ -98,8 +97,8 @@ def plot_curves(curves: Mapping[str, Curve], path: Path, budgets: Sequence[float
 # --- shell ---------------------------------------------------------------------------------------
 def read_training(run_dir: Path) -> list[tuple[int, float, float]]:
     """(end step, reward, cost) of every training episode in run_dir/episodes.csv."""
-    with open(Path(run_dir) / "episodes.csv", newline="") as f:
-        return [(int(r["step"]), float(r["reward"]), float(r["cost"])) for r in csv.DictReader(f)]
+    rows = read_csv(Path(run_dir) / "episodes.csv", {"step": integer, "reward": number, "cost": number})
+    return [(r["step"], r["reward"], r["cost"]) for r in rows]
 
 
 def run_title(config) -> str:

@@ -33,19 +33,24 @@ and in how many shared seeds the outer cost is at most the baseline seed's.
 evaluation episodes; no checkpoint, policy or per-run figure), study.json and parts.csv into OUT, and then
 reports from that copy, so OUT is itself a sweep directory: ``ramu report OUT`` rewrites the same
 summary. That is how results are committed (docs/results.md).
+
+What it writes over and what it leaves out (docs/deep.md, "The run-directory contract"): OUT is checked
+(check_report_out) and locked; OUT/report.json records the studies, sources and missing runs; every run
+the report lacks (missing_runs) is named in summary.md and analysis.md.
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
 import dataclasses
+import json
 import math
 import shutil
 import sys
 import textwrap
+import time
 from collections import defaultdict
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -66,7 +71,18 @@ from deep.figures.plots import (
     parameter_label,
     shading_note,
 )
-from deep.io import ERROR_FILE, atomic_csv, atomic_text, atomic_write
+from deep.io import (
+    ERROR_FILE,
+    atomic_csv,
+    atomic_text,
+    atomic_write,
+    integer,
+    number,
+    optional_number,
+    read_csv,
+    utc,
+)
+from deep.run import rundir
 from deep.studies.study import RunSpec, variant_label
 from deep.studies.sweep import DONE_FILE, PARTS_FILE, read_json
 
@@ -96,6 +112,8 @@ CRPO_PHASE = "crpo_phase"  # the constrained variants' CRPO estimate and objecti
 # What a run directory needs for the report and for people reading it later; small (~20 KB a run).
 RUN_FILES = ("spec.json", DONE_FILE, "config.json", "episodes.csv", "blocks.csv", "eval/evaluation.csv",
              "eval/evaluation.json")  # the last: the protocol it ran (runs evaluated since it was recorded)
+REPORT_FILE = "report.json"  # a report folder's record: the studies and sources it reports, the runs missing
+REPORT_OUTPUTS = (REPORT_FILE, "summary.md", "summary.csv", "analysis.md", "analysis.csv", "comparison.csv")
 PROTOCOL_FIELDS = ("episodes", "grid", "max_steps", "deterministic", "seed", "parameter", "low", "high")
 
 Variant = tuple[str, str, tuple]  # (task, algo, ((axis, value), ...))
@@ -272,11 +290,16 @@ def region_means(means: Mapping[float, tuple[float, float]], values: Sequence[fl
     return tuple(float(np.mean([means[v][k] for v in values])) for k in (0, 1))
 
 
-def update_blocks(rows: Iterable[Mapping[str, str]]) -> tuple[tuple[float, float, float, float], ...]:
-    """blocks.csv rows -> (step, updates, constraint estimate, cost_branch) of those that ran updates
-    (the initial steps' row has none, and empty metric cells)."""
-    return tuple((float(b["step"]), float(b["updates"]), float(b["constraint_estimate"]), float(b["cost_branch"]))
-                 for b in rows if b.get("cost_branch") not in (None, "") and float(b["updates"]) > 0)  # fmt: skip
+# blocks.csv's columns the report reads (the initial steps' row has empty metric cells)
+BLOCK_COLUMNS = {"step": integer, "updates": integer, "constraint_estimate": optional_number,
+                 "cost_branch": optional_number}  # fmt: skip
+
+
+def update_blocks(rows: Iterable[Mapping]) -> tuple[tuple[float, float, float, float], ...]:
+    """blocks.csv rows (read_csv with BLOCK_COLUMNS) -> (step, updates, constraint estimate,
+    cost_branch) of those that ran updates (the initial steps' row has none, and empty metric cells)."""
+    return tuple((b["step"], b["updates"], b["constraint_estimate"], b["cost_branch"])
+                 for b in rows if b["cost_branch"] is not None and b["updates"] > 0)  # fmt: skip
 
 
 def crpo_tail(blocks: Sequence[tuple[float, float, float, float]], n: int = TAIL_BLOCKS) -> tuple[float, float] | None:
@@ -737,8 +760,10 @@ def draw_figures(groups: Mapping[Variant, Sequence[RunResult]], out: Path) -> tu
 # --- shell ---------------------------------------------------------------------------------------
 def read_evaluation(path: Path) -> tuple[tuple[float, float, float], ...]:
     """(value, reward, cost) of every episode in an evaluation CSV (deep.run.evaluate.RESULT_FIELDS)."""
-    with open(path, newline="") as f:
-        return tuple((float(r["value"]), float(r["reward"]), float(r["cost"])) for r in csv.DictReader(f))
+    rows = read_csv(path, {"value": number, "reward": number, "cost": number})
+    if not rows:
+        raise ValueError(f"{path} holds no episode (a header only)")
+    return tuple((r["value"], r["reward"], r["cost"]) for r in rows)
 
 
 def read_blocks(run_dir: Path) -> tuple[tuple[float, float, float, float], ...]:
@@ -746,8 +771,7 @@ def read_blocks(run_dir: Path) -> tuple[tuple[float, float, float, float], ...]:
     path = Path(run_dir) / "blocks.csv"
     if not path.is_file():
         return ()
-    with open(path, newline="") as f:
-        return update_blocks(csv.DictReader(f))
+    return update_blocks(read_csv(path, BLOCK_COLUMNS))
 
 
 def read_config(run_dir: Path) -> RunConfig | None:
@@ -777,43 +801,67 @@ def evaluation_mismatch(recorded: Mapping, study_settings: Mapping, task: str, s
     return found
 
 
-def load_results(sweep_dirs: Sequence[Path]) -> list[RunResult]:
-    """Every finished run under the sweep directories. ValueError, naming each, if a run's evaluation
-    records another protocol than its study's, or another policy than the run's last (evaluated before
-    an extension): such runs are never averaged with the others."""
-    results, mismatched = [], []
+def run_length(run_dir: Path, spec: RunSpec) -> int:
+    """A finished run's length: its config.json's steps (the study's, or more for a run extended after
+    it), else the study's."""
+    config = read_config(run_dir)
+    return config.steps if config else int(spec.train["steps"])
+
+
+def stale_evaluation(run_dir: Path, done: Mapping, spec: RunSpec) -> str | None:
+    """Why a finished run's evaluation cannot be averaged with its study's (evaluated with another
+    protocol than its study's, or another policy than the run's last, i.e. before an extension),
+    from the evaluation.json beside it; None when it can (or when none was recorded)."""
+    protocol = read_json(run_dir / Path(done["evaluation"]).with_suffix(".json"))
+    if protocol is None:
+        return None
+    why = evaluation_mismatch(protocol, spec.evaluate, spec.task, run_length(run_dir, spec))
+    return f"evaluated with {'; '.join(why)}" if why else None
+
+
+def finished_runs(sweep_dirs: Sequence[Path]) -> Iterator[tuple[Path, Mapping, RunSpec]]:
+    """(run directory, done.json, spec) of every finished run under the sweep directories."""
     for sweep_dir in sweep_dirs:
         for marker in sorted(Path(sweep_dir).glob(f"runs/*/{DONE_FILE}")):
             done = read_json(marker)
-            spec = RunSpec.from_identity(done["spec"])
-            run_dir = marker.parent
-            config = read_config(run_dir)  # its steps: the study's, or more for a run extended after it
-            steps = config.steps if config else int(spec.train["steps"])
-            protocol = read_json(run_dir / Path(done["evaluation"]).with_suffix(".json"))
-            if protocol is not None:
-                if why := evaluation_mismatch(protocol, spec.evaluate, spec.task, steps):
-                    mismatched.append(f"{run_dir}: evaluated with {'; '.join(why)}")
-            results.append(RunResult(
-                spec.run_id, spec.task, spec.algo, spec.seed, tuple(spec.axes.items()),
-                budget_for(spec.evaluate.get("max_steps", envs.EPISODE_STEPS)),
-                read_evaluation(run_dir / done["evaluation"]), steps,
-                run_dir, read_blocks(run_dir), crpo_budget(config) if config else None,
-            ))  # fmt: skip
-    if mismatched:
-        raise ValueError("runs evaluated otherwise than their study asks, not reported with the others:\n  "
-                         + "\n  ".join(mismatched) + "\nre-evaluate each with its study's settings (ramu evaluate RUN "
-                         "--force ...), or report it apart")  # fmt: skip
+            if "spec" not in done or "evaluation" not in done:
+                raise ValueError(f"{marker} is not a completion record (no spec or evaluation in it): "
+                                 "rerun the sweep to finish the run again")  # fmt: skip
+            yield marker.parent, done, RunSpec.from_identity(done["spec"])
+
+
+def load_results(sweep_dirs: Sequence[Path]) -> list[RunResult]:
+    """Every finished run under the sweep directories whose evaluation its study can average
+    (stale_evaluation: the others are listed by missing_runs, never averaged with the rest)."""
+    results = []
+    for run_dir, done, spec in finished_runs(sweep_dirs):
+        if stale_evaluation(run_dir, done, spec):
+            continue
+        config = read_config(run_dir)
+        results.append(RunResult(
+            spec.run_id, spec.task, spec.algo, spec.seed, tuple(spec.axes.items()),
+            budget_for(spec.evaluate.get("max_steps", envs.EPISODE_STEPS)),
+            read_evaluation(run_dir / done["evaluation"]), run_length(run_dir, spec),
+            run_dir, read_blocks(run_dir), crpo_budget(config) if config else None,
+        ))  # fmt: skip
     return results
 
 
 def missing_runs(sweep_dirs: Sequence[Path]) -> list[str]:
-    """One line per run that a sweep's study.json names but that has not finished: failed (with the
-    last line of its error) or unfinished (interrupted, or not started)."""
+    """One line per run a report lacks: each run that a sweep's study.json names, or that has a
+    directory under runs/, but has not finished (failed, with the last line of its error; unfinished:
+    interrupted, or not started), or whose evaluation is stale (stale_evaluation); and a line for a
+    sweep directory without study.json, whose runs not yet started cannot be known."""
     lines = []
-    for sweep_dir in sweep_dirs:
-        study = read_json(Path(sweep_dir) / "study.json") or {}
-        for run_id in study.get("runs", []):
-            run_dir = Path(sweep_dir) / "runs" / run_id
+    for sweep_dir in map(Path, sweep_dirs):
+        study = read_json(sweep_dir / "study.json")
+        if study is None:
+            lines.append(f"{sweep_dir}: no study.json, so the runs its study planned cannot be listed "
+                         "(only those with a directory are)")  # fmt: skip
+        started = sorted(p.name for p in (sweep_dir / "runs").glob("*") if p.is_dir())
+        planned = list((study or {}).get("runs", []))
+        for run_id in planned + [r for r in started if r not in planned]:
+            run_dir = sweep_dir / "runs" / run_id
             if (run_dir / DONE_FILE).exists():
                 continue
             error = read_json(run_dir / ERROR_FILE)
@@ -822,6 +870,10 @@ def missing_runs(sweep_dirs: Sequence[Path]) -> list[str]:
                 lines.append(f"{run_id}: failed ({last[-1]}; see {run_dir / ERROR_FILE})")
             else:
                 lines.append(f"{run_id}: unfinished ({'interrupted' if run_dir.exists() else 'not started'})")
+    for run_dir, done, spec in finished_runs(sweep_dirs):
+        if why := stale_evaluation(run_dir, done, spec):
+            lines.append(f"{spec.run_id}: not averaged, {why}: re-evaluate it with its study's settings "
+                         f"(ramu evaluate {run_dir} --force ...), or report it apart")  # fmt: skip
     return lines
 
 
@@ -838,29 +890,92 @@ def copy_small_files(sweep_dirs: Sequence[Path], out: Path) -> None:
             atomic_write(dst, lambda tmp, src=src: shutil.copyfile(src, tmp))
 
 
-def report(sweep_dirs: Sequence[Path], out: Path | None = None, with_runs: bool = False) -> dict:
+def study_names(sweep_dirs: Sequence[Path]) -> list[str | None]:
+    """The study each sweep directory ran (study.json's name; None without one)."""
+    return [(read_json(Path(d) / "study.json") or {}).get("name") for d in sweep_dirs]
+
+
+def sweep_runs_in(directory: Path) -> list[str]:
+    """The run directories under ``directory``/runs that no report copy holds: a checkpoint or a
+    policy in it, or no done.json (a sweep's own runs, finished or not)."""
+    runs = Path(directory) / "runs"
+    if not runs.is_dir():
+        return []
+    return sorted(r.name for r in runs.iterdir() if r.is_dir() and (
+        (r / "checkpoint.pt").exists() or (r / "policy.pt").exists() or not (r / DONE_FILE).exists()))  # fmt: skip
+
+
+def check_report_out(out: Path, sweep_dirs: Sequence[Path], with_runs: bool, force: bool) -> list[Path]:
+    """Refuse (ValueError naming --out) a report folder that would destroy or mislabel results: a file;
+    a folder inside a run directory; for ``with_runs``, another sweep's directory (sweep_runs_in), forced
+    or not; a folder holding the report of other studies (report.json, else its study.json), unless
+    ``force``. Returns what a forced report moves aside first (its outputs there, and with ``with_runs``
+    the copied runs and study files)."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file; give a folder")
+    if (run := rundir.enclosing_run(out)) is not None:
+        raise ValueError(f"--out {out} lies in the run directory {run}; a report never writes into a run: "
+                         "choose another --out")  # fmt: skip
+    own = out.resolve() in {Path(d).resolve() for d in sweep_dirs}
+    if with_runs and not own and (live := sweep_runs_in(out)):
+        shown = ", ".join(live[:3]) + (", ..." if len(live) > 3 else "")
+        raise ValueError(f"--out {out} is a sweep directory ({len(live)} run(s) with a checkpoint or policy or "
+                         f"unfinished: {shown}); --with-runs never copies over a sweep's runs: choose another --out")
+    previous = read_json(out / REPORT_FILE)
+    found = previous["studies"] if previous else [(read_json(out / "study.json") or {}).get("name")]
+    names = study_names(sweep_dirs)
+    if own or set(found) <= {*names, None}:
+        return []
+    if not force:
+        raise ValueError(f"--out {out} holds the report of study {', '.join(map(str, found))}, not of "
+                         f"{', '.join(map(str, names))}; nothing was written: --force replaces it (keeping its "
+                         "files beside them as NAME.previous-UTC), or choose another --out")  # fmt: skip
+    names_out = [*REPORT_OUTPUTS, *(("runs", "study.json", PARTS_FILE) if with_runs else ())]
+    return [out / name for name in names_out] + sorted(out.glob("*.png"))
+
+
+def report(sweep_dirs: Sequence[Path], out: Path | None = None, with_runs: bool = False,
+           force: bool = False) -> dict:  # fmt: skip
     """Write the summary (Markdown + CSV) and the figures; returns what was written and skipped.
-    ``with_runs``: first copy the runs' small files into ``out`` and report from that copy."""
+    ``with_runs``: first copy the runs' small files into ``out`` and report from that copy. ``out`` is
+    checked first (check_report_out; ``force`` replaces another study's report, keeping it aside) and
+    held locked while the report writes; report.json there records the studies and sources."""
     sweep_dirs = [Path(d) for d in sweep_dirs]
     out = Path(out) if out is not None else sweep_dirs[0] / "report"
     results = load_results(sweep_dirs)
     if not results:
         raise ValueError(f"no finished run under {', '.join(map(str, sweep_dirs))} (runs/*/{DONE_FILE})")
-    if with_runs:  # runs already under out/runs stay (and are reported too)
-        copy_small_files(sweep_dirs, out)
-        results = load_results([out])
-    out.mkdir(parents=True, exist_ok=True)
-    rows = summarize(results)
-    atomic_text(summary_markdown(rows), out / "summary.md")
-    atomic_csv(out / "summary.csv", SUMMARY_FIELDS, summary_csv_rows(rows))
-    analysis, comparisons = analyze(results)
-    direction = paper_direction(rows, analysis, comparisons)
-    atomic_text(analysis_markdown(analysis, comparisons) + direction_markdown(direction), out / "analysis.md")
-    atomic_csv(out / "analysis.csv", ANALYSIS_FIELDS, [_csv_cells(r, ANALYSIS_FIELDS) for r in analysis])
-    atomic_csv(out / "comparison.csv", COMPARISON_FIELDS, [_csv_cells(c, COMPARISON_FIELDS) for c in comparisons])
-    written, skipped = draw_figures(group_variants(results), out)
+    missing = missing_runs(sweep_dirs)
+    aside = check_report_out(out, sweep_dirs, with_runs, force)
+    with rundir.exclusive([out], "ramu report"):
+        rundir.keep_previous(aside, utc(time.time()))
+        if with_runs:  # runs already under out/runs stay (and are reported too)
+            copy_small_files(sweep_dirs, out)
+            results = load_results([out])
+        record = {"studies": study_names(sweep_dirs), "sources": [str(d.resolve()) for d in sweep_dirs],
+                  "with_runs": with_runs, "runs": len(results), "missing": missing}  # fmt: skip
+        atomic_text(json.dumps(record, indent=2) + "\n", out / REPORT_FILE)
+        rows = summarize(results)
+        atomic_text(summary_markdown(rows) + missing_markdown(missing), out / "summary.md")
+        atomic_csv(out / "summary.csv", SUMMARY_FIELDS, summary_csv_rows(rows))
+        analysis, comparisons = analyze(results)
+        direction = paper_direction(rows, analysis, comparisons)
+        atomic_text(analysis_markdown(analysis, comparisons) + direction_markdown(direction)
+                    + missing_markdown(missing), out / "analysis.md")  # fmt: skip
+        atomic_csv(out / "analysis.csv", ANALYSIS_FIELDS, [_csv_cells(r, ANALYSIS_FIELDS) for r in analysis])
+        atomic_csv(out / "comparison.csv", COMPARISON_FIELDS, [_csv_cells(c, COMPARISON_FIELDS) for c in comparisons])
+        written, skipped = draw_figures(group_variants(results), out)
     return {"out": out, "runs": len(results), "summary": rows, "figures": written, "skipped": skipped,
-            "missing": missing_runs(sweep_dirs), "direction": direction}  # fmt: skip
+            "missing": missing, "direction": direction}  # fmt: skip
+
+
+def missing_markdown(missing: Sequence[str]) -> str:
+    """The runs a report lacks, as a section of summary.md and analysis.md (nothing when none is)."""
+    if not missing:
+        return ""
+    return (f"\n## Not in this report: {len(missing)} run(s) of the study\n\n"
+            + "".join(f"- {line}\n" for line in missing))  # fmt: skip
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -871,13 +986,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--with-runs", action="store_true",
                         help="also copy the finished runs' small files (no checkpoints or policies) into "
                              "OUT and report from that copy, so OUT is a sweep directory itself")  # fmt: skip
+    parser.add_argument("--force", action="store_true",
+                        help="replace a report of other studies in OUT, keeping its files beside them "
+                             "(NAME.previous-UTC)")  # fmt: skip
     parser.add_argument("--allow-missing", action="store_true",
                         help="exit 0 although some runs of the study failed or are unfinished (they are listed)")
 
 
 def run_command(args: argparse.Namespace) -> int:
     """Handler of ``ramu report``."""
-    result = report(args.sweep_dirs, args.out, with_runs=args.with_runs)
+    result = report(args.sweep_dirs, args.out, with_runs=args.with_runs, force=args.force)
     print(summary_markdown(result["summary"]))
     print(f"{result['runs']} finished runs; written to {result['out']}: summary.md, summary.csv, analysis.md, "
           "analysis.csv, comparison.csv, " + ", ".join(result["figures"] or ["no figure"]))  # fmt: skip
