@@ -168,6 +168,8 @@ GOOD = {"tasks": ["walker_walk"], "algos": ["safe"], "seeds": 1, "steps": 10}
         ({"axes": {"eps": [0.1]}, "train": {"eps": 0.2}}, "both an axis and a [train] setting"),
         ({"resources": {"device": "cuda"}}, "num_gpus is 0"),
         ({"algos": []}, "at least one"),
+        ({"axes": {"safety_coeff": [0.1, 0.10000001]}}, "values 0.1 and 0.10000001 give the same run id part 'safety_coeff0.1'"),
+        ({"algos": ["ramu"], "axes": {"risk_cost": ["cvar:0.5", "cvar-0.5"]}}, "give the same run id part"),
     ],
 )
 def test_invalid_studies_are_rejected_with_a_clear_message(change, message):

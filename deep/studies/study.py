@@ -202,6 +202,14 @@ def validate_study(study: Study) -> Study:
             raise ValueError(f"study {study.name!r}: axis {name} must be a non-empty list without duplicates")
         if name in study.train:
             raise ValueError(f"study {study.name!r}: {name} is both an axis and a [train] setting")
+        shown: dict[str, Any] = {}
+        for value in values:  # each value names its runs' directories: two that print alike would share one
+            token = run_id("", "", 0, {name: value})
+            if token in shown:
+                raise ValueError(f"study {study.name!r}: axis {name} values {shown[token]!r} and {value!r} give the "
+                                 f"same run id part {token.split('__')[2]!r} (numbers are written with 6 "
+                                 "significant digits), so their runs would share a directory: make them differ there")
+            shown[token] = value
     study.resources.validate()
     return study
 
