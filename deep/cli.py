@@ -35,6 +35,23 @@ def _default(name: str) -> str:
     return f"default {getattr(RunConfig, name)}"
 
 
+def plot_command(args: argparse.Namespace) -> int:
+    """Handler of ``ramu plot``: the learning curves of several runs overlaid in one PNG, written as every
+    command writes (never over a run's own file, an existing file only with --force and kept beside,
+    holding the lock of the run it lies in)."""
+    if args.out.suffix.lower() != ".png":
+        raise ValueError(f"--out must be a .png file, got {args.out}")
+    rundir.check_output_file(args.out, "--out", args.force)
+    data, budgets = curves.runs_curves(args.run_dirs, args.labels)  # read before anything is moved aside
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    with rundir.exclusive([rundir.writer_directory(args.out.parent, args.out.parent)], "ramu plot"):
+        rundir.check_output_file(args.out, "--out", args.force)  # again, now under the lock
+        rundir.keep_previous([args.out], utc(time.time()))
+        curves.plot_curves(data, args.out, budgets, "learning curves")
+    print(f"figure: {args.out}")
+    return 0
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ramu", description="RAMU deep learner (CRPO + MPO) on safe dm_control tasks")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -135,7 +152,9 @@ def _parser() -> argparse.ArgumentParser:
     sweep.add_subcommands(sub)
     report.add_subcommands(sub)
     video.add_subcommands(sub)
-    curves.add_subcommands(sub)
+    plot = sub.add_parser("plot", help="overlay the learning curves of chosen runs")
+    curves.add_arguments(plot)
+    plot.set_defaults(func=plot_command)
     return parser
 
 
@@ -188,13 +207,19 @@ def _train_config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> 
             for d in failed:
                 print(f"ramu: not resuming {d}: it failed ({d / ERROR_FILE}); resume it alone with --resume {d}",
                       file=sys.stderr)  # fmt: skip
+            if not run_dirs and (args.resume / "policy.pt").exists():
+                parser.error(f"--resume: {args.resume} is a trained run whose checkpoint was removed (a finished sweep "
+                             "run without keep_checkpoints), so it cannot be extended: train a longer run anew")  # fmt: skip
+            if not run_dirs and (args.resume / "config.json").exists():
+                parser.error(f"--resume: {args.resume} was stopped before its first checkpoint, so nothing of it can be "
+                             f"resumed: remove it (rm -r {args.resume}) and train it again")  # fmt: skip
             if not run_dirs:
                 parser.error(f"--resume: {args.resume} has no checkpoint.pt (nor seed*/checkpoint.pt) to resume from")
         changes = {k: v for k, v in given.items() if k in (*PROCESS_FIELDS, "steps")}
         configs = [RunConfig.load(d) for d in run_dirs]
         for d, length in zip(run_dirs, (c.steps for c in configs)) if args.steps is not None else ():
             step = sweep.checkpoint_step(d)
-            if args.steps <= step:
+            if args.steps < step:
                 raise ValueError(f"--steps {args.steps}: {d}'s checkpoint is at step {step}; a resume can only extend a "
                              f"run (--steps > {step})")  # fmt: skip
             if args.steps < length:  # a killed run would end shorter than it was started to be
@@ -226,6 +251,11 @@ def main(argv: list[str] | None = None) -> int:
             configs, run_dirs, resume = _train_config(args, parser)
             for config in configs:  # before the process settings and the thread message
                 config.validate()
+            if resume and all(sweep.checkpoint_step(d) >= c.steps for c, d in zip(configs, run_dirs)):
+                # The same resume command again after it finished (or after a kill past its last checkpoint).
+                for c, d in zip(configs, run_dirs):
+                    print(f"ramu: {d} is at step {c.steps}, its length: nothing to do (--steps N extends it)")
+                return 0
             keep_freed_memory()
             if configs[0].threads is None:  # a sweep worker's threads come from its study instead
                 import torch
@@ -264,6 +294,8 @@ def main(argv: list[str] | None = None) -> int:
             csv_path = evaluate(args.run_dir, settings, args.out, progress=not args.no_progress, force=args.force)
             print(f"results: {csv_path}\nfigure:  {csv_path.with_suffix('.png')}")
     except ValueError as e:
+        parser.exit(2, f"ramu: error: {e}\n")
+    except OSError as e:  # the file system refused a write: read-only, immutable, not ours, or full
         parser.exit(2, f"ramu: error: {e}\n")
     return 0
 

@@ -10,12 +10,15 @@ Validation that needs torch (a CUDA device present) happens where the device is 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import importlib.util
 import json
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
+
+import numpy as np
 
 import ramu_ref
 from deep import envs
@@ -172,6 +175,21 @@ def resolve_distortion(spec: str) -> ramu_ref.Distortion:
                              "first")  # fmt: skip
         return USER_DISTORTIONS[name]
     return ramu_ref.parse_distortion(spec)
+
+
+def check_sample_weights(distortion: ramu_ref.Distortion, n: int, atol: float = 1e-9) -> None:
+    """Refuse a distortion whose weights for n samples (ramu_ref.sample_weights, the ones the critic
+    targets use) are not those of a coherent risk measure: each non-negative, summing to one, and
+    non-decreasing towards the upper tail (what concavity of g gives, Lemma 2). A g checked concave on
+    a grid can still break this between the grid's points (u + 0.3 sin(2000 pi u) does, for n = 3)."""
+    w = ramu_ref.sample_weights(distortion, n)
+    shown = "[" + ", ".join(f"{x:.4g}" for x in w) + "]"
+    if np.any(w < -atol) or abs(w.sum() - 1.0) > 1e-6 or np.any(np.diff(w) < -atol):
+        raise ValueError(f"{distortion.label}'s weights for {n} samples are {shown}: not non-negative, summing to "
+                         "one and non-decreasing towards the upper tail, so g is not a concave distortion at those "
+                         "points")  # fmt: skip
+
+
 # Fields that say where and how a run executes, not what it is: a resume may change them (deep/cli.py).
 PROCESS_FIELDS = ("device", "threads", "tensorboard")
 
@@ -235,6 +253,7 @@ class RunConfig:
                 distortion = resolve_distortion(getattr(self, name))
                 if self.algorithm.risk:
                     distortion.require_concave("RAMU's risk measure (Theorem 1)")
+                    check_sample_weights(distortion, self.samples)
             except ValueError as e:
                 raise ValueError(f"--{name.replace('_', '-')}: {e}") from None
         if not 0.0 <= self.eps < 0.5:
@@ -299,6 +318,13 @@ class RunConfig:
         """config.json's content: the fields, plus the derived training randomization (null if none)."""
         return {**asdict(self), "randomization": self.randomization()}
 
+    def fingerprint(self) -> str:
+        """A digest of what the run is: every field but the process fields and the length (those a
+        resume may change). policy.pt and evaluation.json carry it, so a file of another run is told
+        apart from this run's own."""
+        identity = {k: v for k, v in asdict(self).items() if k not in (*PROCESS_FIELDS, "steps")}
+        return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:16]
+
     def hyperparameters(self) -> Hyperparameters:
         """The paper's hyperparameters with this run's knobs."""
         knobs = ("hidden", "batch_size", "action_samples", "learning_rate", "tau", "init_log_alpha_std",
@@ -323,9 +349,11 @@ class RunConfig:
         data.setdefault("risk_weighting", "sorted")
         known = {f.name for f in fields(cls)}
         try:
-            return cls(**{k: v for k, v in data.items() if k in known})
-        except TypeError as e:
+            config = cls(**{k: v for k, v in data.items() if k in known})
+            check_field_types(config)
+        except (TypeError, ValueError) as e:
             raise ValueError(f"{path}: {e}") from None
+        return config
 
 
 # What each annotated type admits: an int is a float too, a bool is neither (True would train as seed 1).
@@ -341,17 +369,28 @@ FAKE_ACCELERATOR = "fakecuda"  # deep/agent/devices.py: the fake accelerator's d
 _FIELD_TYPES = {"int": (int,), "float": (int, float), "bool": (bool,), "str": (str,)}
 
 
+def takes(annotation: str, value) -> bool:
+    """Whether a field annotated ``annotation`` (``int``, ``float``, ``bool``, ``str``, each optionally
+    ``| None``; other annotations are not checked here) takes ``value``: a bool is not an int, an int
+    is a float. The one type rule of RunConfig, EvalSettings, Resources and study files."""
+    annotation = str(annotation)
+    base, optional = annotation.removesuffix(" | None"), annotation.endswith(" | None")
+    allowed = _FIELD_TYPES.get(base)
+    if allowed is None:
+        return True
+    if value is None:
+        return optional
+    return isinstance(value, allowed) and not (isinstance(value, bool) and bool not in allowed)
+
+
 def check_field_types(config) -> None:
-    """Raise ValueError naming the first field of the dataclass ``config`` whose value is not of its
-    annotated type (``int``, ``float``, ``bool``, ``str``, each optionally ``| None``): the Python API
-    and study files get the CLI's type checks (steps=2.5, compile="false" and seed=True are refused)."""
+    """Raise ValueError naming the first field of the dataclass ``config`` whose value its annotation
+    does not take (``takes``): the Python API and study files get the CLI's type checks (steps=2.5,
+    compile="false" and seed=True are refused)."""
     for f in fields(config):
         value, annotation = getattr(config, f.name), str(f.type)
-        base, optional = annotation.removesuffix(" | None"), annotation.endswith(" | None")
-        allowed = _FIELD_TYPES.get(base)
-        if allowed is None or (value is None and optional):
-            continue
-        if isinstance(value, bool) and bool not in allowed or not isinstance(value, allowed):
+        if not takes(annotation, value):
+            base, optional = annotation.removesuffix(" | None"), annotation.endswith(" | None")
             flag = f"--{f.name.replace('_', '-')}"
             raise ValueError(f"{flag} must be {'an' if base == 'int' else 'a'} {base}{' or None' if optional else ''}, "
                              f"got {value!r} ({type(value).__name__})")  # fmt: skip

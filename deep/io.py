@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import csv
 import errno
+import hashlib
+import io
 import json
 import math
 import os
@@ -60,7 +62,8 @@ def atomic_write_many(items: Sequence[tuple[Path, Callable[[Path], None]]], suff
         if full:
             path = written[-1][1]
             raise NoSpaceLeft(f"no space left on device writing {path}; the previous {path.name} is kept: free "
-                              "some space, then resume") from None  # fmt: skip
+                              "some space, then run the command again (a run resumes from its last "
+                              "checkpoint)") from None  # fmt: skip
         raise
 
 
@@ -90,14 +93,18 @@ def atomic_text(text: str, path: Path) -> None:
     atomic_write(path, lambda tmp: tmp.write_text(text))
 
 
-def atomic_csv(path: Path, header: Sequence[str], rows: Iterable[Sequence]) -> None:
-    def write(tmp: Path) -> None:
-        with open(tmp, "w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow(header)
-            w.writerows(rows)
+def csv_text(header: Sequence[str], rows: Iterable[Sequence]) -> str:
+    """A CSV table as text, as csv.writer writes it (its digest can be recorded before it is written)."""
+    buffer = io.StringIO(newline="")
+    writer = csv.writer(buffer)
+    writer.writerow(header)
+    writer.writerows(rows)
+    return buffer.getvalue()
 
-    atomic_write(path, write)
+
+def atomic_csv(path: Path, header: Sequence[str], rows: Iterable[Sequence]) -> None:
+    text = csv_text(header, rows)
+    atomic_write(path, lambda tmp: tmp.write_bytes(text.encode()))
 
 
 def append_row(path: Path, fields: Sequence[str], row: dict) -> None:
@@ -154,6 +161,25 @@ class CsvLog:
 
     def close(self) -> None:
         self.file.close()
+
+
+def text_digest(text: str) -> str:
+    """The sha256 of ``text`` as written to a file (UTF-8)."""
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def prefix_digest(path: Path, size: int) -> str:
+    """The sha256 of the first ``size`` bytes of ``path`` (a checkpoint records its logs' digests, so a
+    resume can tell this run's history from another's of the same length)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        digest.update(f.read(size))
+    return digest.hexdigest()
+
+
+def file_digest(path: Path) -> str:
+    """The sha256 of the whole file at ``path`` (equal to text_digest of the text written there)."""
+    return prefix_digest(path, Path(path).stat().st_size)
 
 
 def number(cell: str) -> float:

@@ -130,6 +130,24 @@ def test_ramu_plot_bad_input_gives_clear_errors_and_writes_nothing(tmp_path, cap
     assert sorted(p.name for p in tmp_path.rglob("*")) == before
 
 
+def test_ramu_plot_never_writes_over_a_runs_file_and_replaces_a_figure_only_when_forced(tmp_path, capsys):
+    write_run(tmp_path / "run", [(1.0, 0.0), (2.0, 0.0)])
+    own = tmp_path / "run" / "training.png"
+    own.write_bytes(b"the run's own figure")
+    for force in ([], ["--force"]):
+        with pytest.raises(SystemExit):
+            main(["plot", str(tmp_path / "run"), "--out", str(own), *force])
+        assert "is a file of the run directory" in capsys.readouterr().err and own.read_bytes() == b"the run's own figure"
+    out = tmp_path / "curves.png"
+    out.write_bytes(b"someone's figure")
+    with pytest.raises(SystemExit):
+        main(["plot", str(tmp_path / "run"), "--out", str(out)])
+    assert "exists; nothing was written" in capsys.readouterr().err and out.read_bytes() == b"someone's figure"
+    assert main(["plot", str(tmp_path / "run"), "--out", str(out), "--force"]) == 0
+    (kept,) = tmp_path.glob("curves.png.previous-*")
+    assert kept.read_bytes() == b"someone's figure" and out.read_bytes()[:8] == PNG
+
+
 # --- ramu report: learning curves of every variant ------------------------------------------------
 TASKS, STEPS = ("cartpole_swingup", "walker_run"), 120_000  # 120 1000-step episodes -> 3,000-step bins
 

@@ -131,3 +131,20 @@ def test_safe_target_is_one_unperturbed_sample():
     targets, *_ = critic_targets(learner.nets, learner.state(), batch, noise, hp)
     expected = explicit_targets(learner, batch, noise, [1.0], [1.0])
     np.testing.assert_allclose(targets.numpy(), expected, rtol=1e-5, atol=1e-5)
+
+
+def test_a_distortion_concave_on_the_grid_but_not_at_the_sample_points_is_refused_by_its_weights():
+    """u + 0.3 sin(2000 pi u) is 0 at every point of the 2001-point check grid beyond u, so it passes as
+    concave there; its weights for n = 3 samples are [0.59, -0.19, 0.59] (negative): the run refuses
+    it, naming the weights. A genuinely concave user g (exponential) is accepted at every n."""
+    import ramu_ref
+    from deep.config import RunConfig, register_distortion
+
+    wavy = ramu_ref.distortion(lambda u: u + 0.3 * np.sin(2000 * np.pi * u), "wavy-test")
+    assert wavy.is_concave  # what the grid check alone concludes
+    spec = register_distortion(wavy)
+    with pytest.raises(ValueError, match=r"--risk-cost: wavy-test's weights for 3 samples are \[0.5931, -0.1863, 0.5931\]"):
+        RunConfig(task="cartpole_swingup", algo="ramu", risk_cost=spec, samples=3).validate()
+    smooth = register_distortion(ramu_ref.distortion(lambda u: (1 - np.exp(-2 * u)) / (1 - np.exp(-2)), "exp2-test"))
+    for n in (1, 2, 3, 5, 10):
+        RunConfig(task="cartpole_swingup", algo="ramu", risk_cost=smooth, samples=n).validate()

@@ -4,6 +4,7 @@ run, a strict resume contract, and one clear line for every fault (docs/deep.md)
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import os
 import random
@@ -79,7 +80,7 @@ def test_a_second_writer_is_refused_naming_the_holder_and_touches_nothing(run, t
     holder = hold_lock(run)
     try:
         before = files(run)
-        err = refused(["train", "--resume", str(run), "--no-progress"], capsys)
+        err = refused(["train", "--resume", str(run), "--steps", "250", "--no-progress"], capsys)
         assert f"pid {holder.pid} (test holder)" in err
         refused(["evaluate", str(run), "--episodes", "1", "--grid", "2", "--max-steps", "5", "--no-progress"], capsys)
         assert files(run) == before
@@ -122,8 +123,8 @@ def test_out_refuses_anything_but_a_new_or_empty_folder(run, tmp_path, capsys, w
     before = target.read_bytes() if target.is_file() else files(target)
     err = refused(["train", "cartpole_swingup", *TINY, "--out", str(target)], capsys)
     assert ("is a file" if what == "a file" else "is not empty") in err
-    if what == "finished run without checkpoint":
-        assert f"--resume {target}" in err
+    if what == "finished run without checkpoint":  # a finished sweep run: never told to remove it
+        assert "checkpoint was removed" in err and "rm -r" not in err
     assert (target.read_bytes() if target.is_file() else files(target)) == before
 
 
@@ -135,11 +136,13 @@ def test_a_checkpoint_of_another_run_is_refused_before_anything_is_written(finis
     assert files(run) == before
 
 
-def test_resume_steps_at_or_below_the_checkpoint_is_refused(run, capsys):
+def test_resume_steps_below_the_checkpoint_is_refused_and_at_it_does_nothing(run, capsys):
     before = files(run)
-    for steps in ("100", "200"):
-        err = refused(["train", "--resume", str(run), "--steps", steps, "--no-progress"], capsys)
-        assert "step 200" in err and "extend" in err
+    err = refused(["train", "--resume", str(run), "--steps", "100", "--no-progress"], capsys)
+    assert "step 200" in err and "extend" in err
+    for again in (["--steps", "200"], []):  # the same command after it finished: nothing written
+        assert main(["train", "--resume", str(run), *again, "--no-progress"]) == 0
+        assert "nothing to do" in capsys.readouterr().out
     assert files(run) == before
 
 
@@ -283,3 +286,228 @@ def test_a_run_ending_mid_episode_ends_with_a_checkpoint_and_can_be_extended(tmp
     rows = list(csv.DictReader((run / "episodes.csv").read_text().splitlines()))
     assert [int(r["length"]) for r in rows] == [50, 50, 50, 50, 20, 50, 30]
     assert [int(r["episode"]) for r in rows] == list(range(7))
+
+
+# --- results carry their identity -----------------------------------------------------------------------
+EVAL = ["--episodes", "1", "--grid", "2", "--max-steps", "5", "--no-progress"]
+
+
+def test_a_checkpoint_of_another_history_of_the_same_run_is_refused(run, capsys):
+    """Same config and log sizes, another history (here one byte of a logged wall time): the checkpoint
+    records its logs' digests, not only their sizes."""
+    log = run / "episodes.csv"
+    data = bytearray(log.read_bytes())
+    last_digit = max(i for i, c in enumerate(data) if chr(c).isdigit())
+    data[last_digit] = ord(str((int(chr(data[last_digit])) + 1) % 10))
+    log.write_bytes(bytes(data))
+    before = files(run)
+    err = refused(["train", "--resume", str(run), "--steps", "250", "--no-progress"], capsys)
+    assert "differs from the log its checkpoint recorded" in err and str(log) in err
+    assert files(run) == before
+
+
+def test_a_policy_of_another_run_or_shape_is_refused_in_one_line(finished_runs, run, capsys):
+    shutil.copy(finished_runs["ramu"] / "policy.pt", run / "policy.pt")  # same network shape, another run
+    err = refused(["evaluate", str(run), *EVAL], capsys)
+    assert "is the policy of another run" in err and not (run / "eval").exists()
+    state = torch.load(finished_runs["safe"] / "policy.pt", weights_only=True)
+    wider = {k: torch.zeros(*(2 * n for n in v.shape)) for k, v in state["policy"].items()}
+    torch.save({**{k: v for k, v in state.items() if k != "run"}, "policy": wider}, run / "policy.pt")
+    assert "does not fit the network config.json describes" in refused(["evaluate", str(run), *EVAL], capsys)
+
+
+def test_an_evaluation_records_its_run_and_the_digest_of_its_table(run):
+    assert main(["evaluate", str(run), *EVAL]) == 0
+    record = json.loads((run / "eval" / "evaluation.json").read_text())
+    assert record["run"] == RunConfig.load(run).fingerprint()
+    assert record["csv_sha256"] == hashlib.sha256((run / "eval" / "evaluation.csv").read_bytes()).hexdigest()
+    assert record["policy_step"] == 200
+
+
+def test_evaluation_temporary_files_are_removed_by_the_next_evaluation(run):
+    (run / "eval").mkdir()
+    stale = run / "eval" / ".evaluation.csv.k1l2.tmp"
+    stale.write_text("half")
+    assert main(["evaluate", str(run), *EVAL]) == 0
+    assert not stale.exists()
+
+
+# --- fault injection: a kill at each step of a write sequence ------------------------------------------
+class Killed(BaseException):
+    """What a SIGKILL does to a write sequence, at a chosen step (no except clause catches it as an error)."""
+
+
+def kill_at(monkeypatch, step: int) -> list[int]:
+    """Make the ``step``-th file-system commit (os.replace, os.rename, os.unlink: the steps of every write
+    sequence here) raise Killed; returns the counter, so a caller knows whether the step came."""
+    count = [0]
+    for name in ("replace", "rename", "unlink"):
+        real = getattr(os, name)
+
+        def fake(*args, _real=real, **kwargs):
+            count[0] += 1
+            if count[0] == step:
+                raise Killed
+            return _real(*args, **kwargs)
+
+        monkeypatch.setattr(os, name, fake)
+    return count
+
+
+def each_kill(monkeypatch, action, check) -> int:
+    """Run ``action`` killed at step 1, 2, ... until it runs through; ``check(killed)`` after each."""
+    step = 0
+    while True:
+        step += 1
+        with monkeypatch.context() as patch:
+            count = kill_at(patch, step)
+            try:
+                action()
+                killed = False
+            except Killed:
+                killed = True
+        check(killed)
+        if not killed:
+            assert count[0] < step
+            return step - 1
+
+
+def test_a_forced_evaluation_killed_at_each_step_loses_nothing_and_mislabels_nothing(run, monkeypatch):
+    from deep.studies.report import stale_evaluation
+    from deep.studies.study import RunSpec
+
+    assert main(["evaluate", str(run), *EVAL, "--seed", "0"]) == 0
+    eval_dir = run / "eval"
+    old = (eval_dir / "evaluation.csv").read_bytes()
+    spec = RunSpec("r", {"task": "cartpole_swingup", "steps": 200}, {}, {})
+    new = []
+
+    def check(killed):
+        tables = [p.read_bytes() for p in eval_dir.glob("evaluation.csv*")]
+        assert old in tables  # the old result is never lost: in place, or kept beside
+        table, record = eval_dir / "evaluation.csv", eval_dir / "evaluation.json"
+        if table.exists() and record.exists() and json.loads(record.read_text())["csv_sha256"] == \
+                hashlib.sha256(table.read_bytes()).hexdigest():  # fmt: skip
+            seed = json.loads(record.read_text())["seed"]  # a consistent pair is what its record says
+            assert (table.read_bytes() == old) == (seed == 0)
+            if seed == 1:
+                new.append(table.read_bytes())
+        else:  # anything else is named by the report, never averaged
+            assert stale_evaluation(run, {"evaluation": "eval/evaluation.csv"}, spec) is not None
+        if killed:  # the next start of a writer clears what the kill left
+            rundir.remove_interrupted_writes(eval_dir)
+
+    steps = each_kill(monkeypatch, lambda: main(["evaluate", str(run), *EVAL, "--seed", "1", "--force"]), check)
+    assert steps >= 3 and new  # moved aside, record, table at least
+
+
+def test_a_resume_killed_at_each_step_ends_as_an_uninterrupted_one(finished_runs, tmp_path, monkeypatch):
+    clean = tmp_path / "clean"
+    shutil.copytree(finished_runs["safe"], clean)
+    assert main(["train", "--resume", str(clean), "--steps", "250", "--no-progress"]) == 0
+    killed_run = tmp_path / "killed"
+    shutil.copytree(finished_runs["safe"], killed_run)
+    resume = ["train", "--resume", str(killed_run), "--steps", "250", "--no-progress"]
+    steps = each_kill(monkeypatch, lambda: main(resume), lambda killed: None)
+    assert steps >= 3
+    def rows(path):
+        return [{k: v for k, v in r.items() if k not in MACHINE_FIELDS} for r in csv.DictReader(path.read_text().splitlines())]
+
+    for name in ("episodes.csv", "blocks.csv"):
+        assert rows(killed_run / name) == rows(clean / name), name
+    policy = lambda d: torch.load(d / "policy.pt", weights_only=True)  # noqa: E731
+    assert policy(killed_run)["step"] == 250
+    for k, v in policy(clean)["policy"].items():
+        assert torch.equal(v, policy(killed_run)["policy"][k]), k
+
+
+def test_a_report_killed_at_each_step_leaves_its_sources_untouched_and_reruns_whole(tmp_path, monkeypatch):
+    from test_report import EPISODES, SMALL, make_sweep
+
+    sweep = make_sweep(tmp_path / "sweep", {**SMALL, "seeds": [0, 1]}, lambda spec: (EPISODES[("safe", spec.seed)], [(1.0, 0.0)]))
+    sources = files(sweep)
+    assert main(["report", str(sweep), "--with-runs", "--out", str(tmp_path / "clean")]) == 0
+    out = tmp_path / "out"
+
+    def check(killed):
+        assert files(sweep) == sources
+        if killed:
+            assert main(["report", str(sweep), "--with-runs", "--out", str(out)]) == 0
+            made = {k: v for k, v in files(out).items() if not k.endswith(".png") and k != "report.json"}
+            clean = {k: v for k, v in files(tmp_path / "clean").items() if not k.endswith(".png") and k != "report.json"}
+            assert made == clean
+
+    assert each_kill(monkeypatch, lambda: main(["report", str(sweep), "--with-runs", "--out", str(out)]), check) >= 5
+
+
+def test_a_run_killed_before_its_first_checkpoint_says_how_to_start_again(run, capsys):
+    (run / "checkpoint.pt").unlink()  # what a kill before the first checkpoint leaves: config.json, logs
+    (run / "policy.pt").unlink()
+    for argv in (["train", "--resume", str(run), "--no-progress"],
+                 ["train", "cartpole_swingup", *TINY, "--out", str(run)]):  # fmt: skip
+        with pytest.raises(SystemExit):
+            main(argv)
+        err = capsys.readouterr().err
+        assert "stopped before its first checkpoint" in err and f"rm -r {run}" in err, err
+
+
+def test_random_bytes_as_a_checkpoint_are_called_damaged(run, capsys):
+    (run / "checkpoint.pt").write_bytes(random.Random(0).randbytes(5000))
+    err = refused(["train", "--resume", str(run), "--steps", "250", "--no-progress"], capsys)
+    assert "not a torch file" in err and "Python objects" not in err
+
+
+# --- one line, never a traceback ---------------------------------------------------------------------------
+def study_file(tmp_path: Path, extra: str) -> str:
+    path = tmp_path / "study.toml"
+    path.write_text('tasks = ["cartpole_swingup"]\nalgos = ["safe"]\nseeds = 1\nsteps = 10\n' + extra)
+    return str(path)
+
+
+@pytest.mark.parametrize("extra, message", [
+    ("train = 5\n", "train must be a table"),
+    ("axes = 5\n", "axes must be a table"),
+    ('[sweep]\nkeep_checkpoints = "no"\n', "keep_checkpoints must be true or false"),
+])  # fmt: skip
+def test_malformed_study_files_give_one_line(tmp_path, capsys, extra, message):
+    assert message in refused(["sweep", study_file(tmp_path, extra), "--out", str(tmp_path / "s"), "--list"], capsys)
+
+
+def test_a_file_where_a_folder_is_needed_gives_one_line(run, tmp_path, capsys):
+    a_file = tmp_path / "a_file"
+    a_file.write_text("mine")
+    assert "is a file, not a directory" in refused(["sweep", study_file(tmp_path, ""), "--out", str(a_file)], capsys)
+    assert "is a file" in refused(["evaluate", str(run), *EVAL, "--out", str(a_file)], capsys)
+    assert a_file.read_text() == "mine"
+
+
+@pytest.mark.parametrize("field, value", [("hidden", "32"), ("steps", 1750.5)])
+def test_a_config_json_of_the_wrong_type_is_named(run, capsys, field, value):
+    record = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**record, field: value}))
+    err = refused(["evaluate", str(run), *EVAL], capsys)
+    assert str(run / "config.json") in err and f"--{field} must be an int" in err
+
+
+def test_an_impossible_buffer_size_gives_one_line(tmp_path, capsys):
+    err = refused(["train", "cartpole_swingup", *TINY, "--buffer-size", "1000000000000", "--out", str(tmp_path / "r")],
+                  capsys)  # fmt: skip
+    assert "--buffer-size 1000000000000: the replay buffer needs" in err
+
+
+def test_an_unwritable_folder_gives_one_line(run, tmp_path, capsys, monkeypatch):
+    """A read-only or immutable folder (simulated: tests may run as root, whom permissions do not stop)."""
+    import tempfile
+
+    def read_only(*args, **kwargs):
+        raise OSError(30, "Read-only file system", str(kwargs.get("dir", args[2] if len(args) > 2 else "")))
+
+    monkeypatch.setattr(tempfile, "mkstemp", read_only)
+    for argv in (["train", "--resume", str(run), "--steps", "250", "--no-progress"],
+                 ["train", "cartpole_swingup", *TINY, "--out", str(tmp_path / "new")],
+                 ["evaluate", str(run), *EVAL]):  # fmt: skip
+        assert "Read-only file system" in refused(argv, capsys)
+    real_open = os.open
+    monkeypatch.setattr(os, "open", lambda path, *a, **k: (_ for _ in ()).throw(PermissionError(13, "Permission denied"))
+                        if str(path).endswith(rundir.LOCK_FILE) else real_open(path, *a, **k))  # fmt: skip
+    assert "cannot write into" in refused(["sweep", study_file(tmp_path, ""), "--out", str(tmp_path / "s")], capsys)

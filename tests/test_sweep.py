@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -22,6 +23,7 @@ from deep.studies.study import Resources, load_study, parse_study
 from deep.studies.sweep import (
     DONE_FILE,
     ERROR_FILE,
+    EVAL_DIR,
     SPEC_FILE,
     EachRun,
     Placement,
@@ -418,3 +420,94 @@ def test_whole_smoke_study_trains_evaluates_and_reports(tmp_path):
     """All 35 runs of the smoke study (about 95 s on 2 quiet cores at these sizes)."""
     study = smoke_then_report(tmp_path, only=())
     assert len(study.runs()) == 35
+
+
+def worker_pid(run_dir: Path, deadline: float) -> int:
+    """The pid of the sweep worker holding ``run_dir`` (its lock file names it), once it does."""
+    while time.time() < deadline:
+        lock = run_dir / ".lock"
+        text = lock.read_text() if lock.exists() else ""
+        if "sweep worker" in text:
+            return int(text.split()[1])
+        time.sleep(0.1)
+    raise AssertionError(f"no sweep worker took {run_dir}")
+
+
+def test_a_sweep_worker_dies_with_its_sweep_and_a_rerun_never_writes_into_a_held_run(tmp_path, capsys):
+    """Killing only the sweep's main process ends its worker too (else it trains unsupervised); a run
+    directory another live process holds gets nothing written by a rerun (no error.json beside a
+    finished run), and the rerun names the holder."""
+    study_file = tmp_path / "orphan.toml"
+    study_file.write_text(
+        'tasks = ["cartpole_swingup"]\nalgos = ["safe"]\nseeds = 1\nsteps = 100000\n'
+        "[train]\ninitial_steps = 1000\nblock = 250\ncheckpoint_every = 1000\nbuffer_size = 3000\n"
+        "hidden = 16\nbatch_size = 16\naction_samples = 4\n"
+    )
+    out = tmp_path / "out"
+    run_dir = out / "runs" / "cartpole_swingup__safe__seed0"
+    cmd = [sys.executable, "-m", "deep.studies.sweep", str(study_file), "--out", str(out), "--workers", "1", "--no-progress"]
+    main = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    worker = worker_pid(run_dir, time.time() + 120)
+    os.kill(main.pid, signal.SIGKILL)  # the main process only
+    main.wait()
+    deadline = time.time() + 20
+    while time.time() < deadline:
+        try:
+            os.kill(worker, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.1)
+    else:
+        os.kill(worker, signal.SIGKILL)
+        raise AssertionError("the worker outlived its sweep")
+    # A run held by another live process (a holder standing in for an orphan of an older version).
+    code = ("import sys, time\nfrom deep.run import rundir\nwith rundir.exclusive([sys.argv[1]], 'an old worker'):\n"
+            "    print('locked', flush=True)\n    time.sleep(300)\n")  # fmt: skip
+    holder = subprocess.Popen([sys.executable, "-c", code, str(run_dir)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        before = {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file() and p.name != ".lock"}
+        (outcome,) = sweep(load_study(study_file), out, workers=1, progress=False)
+        assert outcome.status == "failed" and f"pid {holder.pid} (an old worker)" in outcome.error
+        assert {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file() and p.name != ".lock"} == before
+        assert not (run_dir / "error.json").exists()
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def closing_runner(spec, run_dir, resume, device):
+    """Leaves what a trained and evaluated run leaves (a checkpoint, a policy, an evaluation), counting its calls."""
+    from deep.io import atomic_csv
+
+    with open(run_dir / "calls.txt", "a") as f:
+        f.write(f"resume={resume}\n")
+    (run_dir / "checkpoint.pt").write_bytes(b"state")
+    (run_dir / "policy.pt").write_bytes(b"policy")
+    (run_dir / EVAL_DIR).mkdir(exist_ok=True)
+    atomic_csv(run_dir / EVAL_DIR / "evaluation.csv", ("value", "reward", "cost"), [(1.0, 2.0, 3.0)])
+
+
+def test_a_sweep_killed_at_each_step_of_its_close_out_loses_no_finished_run(tmp_path, monkeypatch):
+    """Kill (in process) at every file-system step of a two-run sweep, then sweep again: every run ends
+    finished exactly once, a run that had its done.json is never run again, none ends with error.json
+    or a spare checkpoint."""
+    from test_rundir import each_kill
+
+    study = parse_study({"tasks": ["cartpole_swingup"], "algos": ["safe", "ramu"], "seeds": [0], "steps": 10})
+    out = tmp_path / "out"
+
+    def check(killed):
+        finished = {d: calls(d) for d in out.glob("runs/*") if (d / DONE_FILE).exists()}
+        outcomes = sweep(study, out, workers=0, runner=EachRun(closing_runner), progress=False)
+        assert all(o.status in ("done", "skipped") for o in outcomes)
+        for run_dir in (out / "runs").iterdir():
+            assert (run_dir / DONE_FILE).exists() and not (run_dir / "error.json").exists()
+            assert not (run_dir / "checkpoint.pt").exists()
+        for run_dir, before in finished.items():  # finished before the rerun: not run again
+            assert calls(run_dir) == before
+        shutil.rmtree(out)
+
+    steps = each_kill(monkeypatch, lambda: sweep(study, out, workers=0, runner=EachRun(closing_runner), progress=False),
+                      check)  # fmt: skip
+    assert steps >= 8  # per run: spec.json, evaluation, done.json, checkpoint removal; and the study's own files

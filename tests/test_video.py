@@ -5,6 +5,8 @@ nothing. Renders over EGL (MUJOCO_GL=egl)."""
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 import pytest
 import torch
@@ -23,10 +25,12 @@ from deep.run.video import (
     draw_gauge,
     gauge_box_height,
     load_font,
+    mp4_complete,
     select_gl_backend,
     tile_camera,
     tile_values,
     video,
+    write_frames,
 )
 from deep.seeding import stream_seed
 
@@ -247,3 +251,51 @@ def test_cartpole_limits_are_drawn_where_the_camera_sees_the_cart_limits(coeff):
     centres = sorted(float(g.mean()) for g in groups)
     np.testing.assert_allclose(centres, expected, atol=2.0)
     env.close()
+
+
+def test_an_mp4_cut_short_is_told_from_a_complete_one(tmp_path):
+    frames_ = (np.full((32, 48, 3), 40 * k, dtype=np.uint8) for k in range(5))
+    path = tmp_path / "v.mp4"
+    assert write_frames(path, frames_, fps=5, total=5, progress=False) == 5
+    assert mp4_complete(path)
+    data = path.read_bytes()
+    for cut in (len(data) - 1, len(data) // 2, 20):
+        (tmp_path / "cut.mp4").write_bytes(data[:cut])
+        assert not mp4_complete(tmp_path / "cut.mp4"), cut
+
+
+def test_a_full_disk_while_encoding_gives_one_line_and_no_finalizer_tracebacks(run_dir, tmp_path, capfd, monkeypatch):
+    """Pillow's and imageio's writers flush again when finalized; on a full disk each flush fails, and
+    Python would print "Exception ignored" tracebacks after the error (a full disk simulated here)."""
+    import errno
+
+    import imageio.v2 as imageio
+
+    class FullDisk:
+        def __init__(self, *args, **kwargs):
+            pass
+
+        def append_data(self, image):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def close(self):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        __enter__ = lambda self: self  # noqa: E731
+        __exit__ = lambda self, *exc: self.close()  # noqa: E731
+
+        def __del__(self):
+            self.close()
+
+    monkeypatch.setattr(imageio, "get_writer", FullDisk)
+    unraisable = []  # what Python would print as "Exception ignored in ..."
+    monkeypatch.setattr(sys, "unraisablehook", unraisable.append)
+    with pytest.raises(SystemExit):
+        main(["video", str(run_dir), "--out", str(tmp_path / "v.gif"), "--steps", "5", "--no-progress"])
+    import gc
+
+    gc.collect()  # whatever still holds a writer is finalized now, before stderr is read
+    err = capfd.readouterr().err
+    assert "No space left on device" in err or "no space left" in err
+    assert "Exception ignored" not in err and "Traceback" not in err and not unraisable, (err, unraisable)
+    assert not (tmp_path / "v.gif").exists()

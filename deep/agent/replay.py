@@ -34,10 +34,17 @@ class ReplayBuffer:
         self.capacity, self.size, self.cursor = capacity, 0, 0
         widths = {"obs": obs_dim, "action": action_dim, "next_obs": obs_dim}
         # torch.empty reserves but does not touch pages: memory is committed as the buffer fills.
-        self.data = {
-            f: torch.empty((capacity, widths[f]) if f in widths else (capacity,), device=device)
-            for f in FIELDS
-        }
+        try:
+            self.data = {
+                f: torch.empty((capacity, widths[f]) if f in widths else (capacity,), device=device)
+                for f in FIELDS
+            }
+        except (RuntimeError, MemoryError) as e:  # the allocator refused the reservation
+            if "alloc" not in str(e).lower() and not isinstance(e, MemoryError):
+                raise
+            need = capacity * (sum(widths.values()) + len(FIELDS) - len(widths)) * 4 / 2**30
+            raise ValueError(f"--buffer-size {capacity}: the replay buffer needs {need:,.1f} GiB, more than this "
+                             "machine can reserve") from None  # fmt: skip
 
     def extend(self, rows: dict[str, np.ndarray]) -> None:
         """Append T transitions given as host arrays (T, ...) keyed by field name."""

@@ -127,8 +127,9 @@ class TrainingPlot:
         return True
 
 
-def plot_runs(run_dirs: Sequence[Path], out: Path, labels: Sequence[str] | None = None) -> Path:
-    """``ramu plot``: the learning curves of several runs overlaid in one PNG."""
+def runs_curves(run_dirs: Sequence[Path], labels: Sequence[str] | None = None) -> tuple[dict, list[float]]:
+    """``ramu plot``'s data: each run's learning curve by its label (default: its path), and the
+    budget line of each run's episode length."""
     if labels is not None and len(labels) != len(run_dirs):
         raise ValueError(f"--labels: give one label per run ({len(run_dirs)}), got {len(labels)}")
     labels = list(labels) if labels is not None else [str(d) for d in run_dirs]
@@ -142,24 +143,13 @@ def plot_runs(run_dirs: Sequence[Path], out: Path, labels: Sequence[str] | None 
             raise ValueError(f"{run_dir} has no finished training episode yet (episodes.csv)")
         curves[label] = curve(episodes)
         budgets.append(budget_for(config.episode_steps))
-    out = Path(out)
-    if out.suffix.lower() != ".png":
-        raise ValueError(f"--out must be a .png file, got {out}")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    plot_curves(curves, out, budgets, "learning curves")
-    return out
+    return curves, budgets
 
 
-def run_command(args: argparse.Namespace) -> int:
-    """Handler of ``ramu plot``."""
-    print(f"figure: {plot_runs(args.run_dirs, args.out, args.labels)}")
-    return 0
-
-
-def add_subcommands(subparsers) -> None:
-    """Add ``plot`` to the ``ramu`` CLI's subparsers (handler in ``func``)."""
-    parser = subparsers.add_parser("plot", help="overlay the learning curves of chosen runs")
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``ramu plot``'s arguments (the command itself: deep/cli.py, which checks what it writes over)."""
     parser.add_argument("run_dirs", type=Path, nargs="+", metavar="RUN_DIR", help="run directories")
     parser.add_argument("--labels", nargs="+", default=None, help="legend labels, one per run (default the paths)")
     parser.add_argument("--out", type=Path, default=Path("learning_curves.png"), help="PNG file to write")
-    parser.set_defaults(func=run_command)
+    parser.add_argument("--force", action="store_true",
+                        help="replace an existing --out, keeping the old one beside it (NAME.previous-UTC)")

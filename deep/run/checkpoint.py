@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pickle
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -23,6 +24,8 @@ def load_checkpoint(path: Path, mmap: bool = False) -> dict:
     arrays) raises ValueError naming the file; nothing in it is run. ``mmap``: map the tensors instead
     of reading them (a cheap look at the small entries of a large checkpoint).
     """
+    if Path(path).is_file() and not zipfile.is_zipfile(path):  # torch.save writes zip archives
+        raise ValueError(f"{path}: cannot read it (not a torch file): the file is truncated or damaged")
     try:
         return torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
     except (RuntimeError, EOFError) as e:  # a truncated or overwritten file

@@ -21,7 +21,7 @@ from deep.agent.actor import Actor, single_threaded
 from deep.agent.networks import GaussianPolicy
 from deep.config import EvalSettings, RunConfig
 from deep.figures.plots import plot_evaluation
-from deep.io import atomic_csv, atomic_text, utc
+from deep.io import atomic_write_many, csv_text, text_digest, utc
 from deep.run import rundir
 from deep.run.checkpoint import load_checkpoint
 from deep.seeding import stream_seed
@@ -61,19 +61,30 @@ def load_actor(run_dir: Path) -> tuple[RunConfig, Actor, int]:
     if not path.exists():
         raise ValueError(f"{run_dir} has no policy.pt yet (the run has not reached a checkpoint)")
     state = load_checkpoint(path)
+    recorded = state.get("run")  # policies saved before fingerprints carry none
+    if recorded is not None and recorded != config.fingerprint():
+        raise ValueError(f"{path} is the policy of another run (its run fingerprint {recorded}, config.json's "
+                         f"{config.fingerprint()}); nothing was evaluated")  # fmt: skip
     env = envs.make(config.task)
     policy = GaussianPolicy(env.observation_space.shape[0], env.action_space.shape[0], config.hidden, config.fidelity)
-    policy.load_state_dict(state["policy"])
+    try:
+        policy.load_state_dict(state["policy"])
+    except (RuntimeError, KeyError) as e:
+        first = str(e).strip().splitlines()[0]
+        raise ValueError(f"{path} does not fit the network config.json describes ({config.task}, hidden "
+                         f"{config.hidden}): {first}") from None  # fmt: skip
     actor = Actor([policy], [stream_seed("eval_actor", config.seed)])
     actor.sync([policy], state["obs_mean"][None], state["obs_std"][None])
     return config, actor, int(state["step"])
 
 
-def protocol(settings: EvalSettings, test: envs.TestPerturbation, step: int) -> dict:
+def protocol(settings: EvalSettings, test: envs.TestPerturbation, step: int, run: str, csv_digest: str) -> dict:
     """What an evaluation ran, resolved (written beside its CSV): the settings with the parameter and
-    range filled in, the nominal value and the policy's step."""
+    range filled in, the nominal value, the policy's step and run (RunConfig.fingerprint), and the
+    digest of the CSV it describes (so a CSV and a record of different evaluations are told apart)."""
     resolved = dataclasses.replace(settings, parameter=test.parameter, low=test.low, high=test.high)
-    return {**dataclasses.asdict(resolved), "nominal": test.nominal, "policy_step": step}
+    return {**dataclasses.asdict(resolved), "nominal": test.nominal, "policy_step": step, "run": run,
+            "csv_sha256": csv_digest}  # fmt: skip
 
 
 def run_episode(env, actor: Actor, seed: int, max_steps: int, deterministic: bool) -> tuple[float, float, int]:
@@ -101,6 +112,7 @@ def evaluate(run_dir: Path, settings: EvalSettings, out_dir: Path | None = None,
     if not (run_dir / "config.json").exists():
         raise ValueError(f"{run_dir} is not a run directory (no config.json)")
     with rundir.exclusive([rundir.writer_directory(run_dir, out_dir)], "ramu evaluate"):
+        rundir.remove_interrupted_writes(out_dir)
         existing = out_dir / "evaluation.csv"
         if existing.exists() and not force:
             raise ValueError(f"{out_dir} already holds an evaluation ({existing}); nothing was changed: --force "
@@ -131,8 +143,12 @@ def _evaluate(run_dir: Path, settings: EvalSettings, out_dir: Path, progress: bo
     csv_path = out_dir / "evaluation.csv"
     if force:  # the episodes ran: only now is the old result moved aside
         rundir.keep_previous([csv_path, out_dir / PROTOCOL_FILE, csv_path.with_suffix(".png")], utc(time.time()))
-    atomic_csv(csv_path, RESULT_FIELDS, rows)
-    atomic_text(json.dumps(protocol(settings, test, step), indent=1) + "\n", out_dir / PROTOCOL_FILE)
+    table = csv_text(RESULT_FIELDS, rows)
+    record = json.dumps(protocol(settings, test, step, config.fingerprint(), text_digest(table)), indent=1) + "\n"
+    # The record replaces its file first: a kill between the two leaves a record whose digest does not
+    # match the CSV beside it (the report names it), never an old record above a new CSV.
+    atomic_write_many([(out_dir / PROTOCOL_FILE, lambda tmp: tmp.write_text(record)),
+                       (csv_path, lambda tmp: tmp.write_bytes(table.encode()))])  # fmt: skip
     budget = envs.SAFETY_BUDGET * settings.max_steps / envs.EPISODE_STEPS
     title = f"{config.task}, {config.algo}, seed {config.seed}, step {step}"
     plot_evaluation(

@@ -39,6 +39,24 @@ def keep_freed_memory() -> bool:
     return bool(mallopt(m_mmap_max, 0)) and bool(mallopt(m_trim_threshold, 2**30))
 
 
+def die_with_parent(parent_pid: int) -> bool:
+    """Have the kernel SIGKILL this process when its parent (``parent_pid``) ends, however it ends
+    (Linux prctl PR_SET_PDEATHSIG; a no-op, False, elsewhere), and end now if it already has: a sweep
+    worker never trains unsupervised. A killed worker loses only the work since its last checkpoint."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        pr_set_pdeathsig = 1  # <linux/prctl.h>
+        if libc.prctl(pr_set_pdeathsig, 9, 0, 0, 0) != 0:  # 9: SIGKILL
+            return False
+    except (OSError, AttributeError):
+        return False
+    if os.getppid() != parent_pid:  # the parent died before the signal was armed
+        os._exit(1)
+    return True
+
+
 def usable_cpus() -> int:
     """The CPUs this process may run on (its affinity mask, e.g. under taskset or a container's cpuset)."""
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)

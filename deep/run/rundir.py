@@ -30,8 +30,13 @@ def _acquire(directory: Path, what: str) -> None:
     if directory in _held:
         _held[directory][1] += 1
         return
-    directory.mkdir(parents=True, exist_ok=True)
-    fd = os.open(directory / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+    if directory.exists() and not directory.is_dir():
+        raise ValueError(f"{directory} is a file, not a directory; nothing was written: give a folder")
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        fd = os.open(directory / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as e:  # read-only, immutable, not ours, or a full disk
+        raise ValueError(f"cannot write into {directory} ({e.strerror}); nothing was written") from None
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
@@ -39,8 +44,12 @@ def _acquire(directory: Path, what: str) -> None:
         os.close(fd)
         raise RunDirectoryBusy(f"{directory} is being written by {holder}; nothing was changed: wait for it to "
                                "finish (or stop it), or write elsewhere") from None  # fmt: skip
-    os.ftruncate(fd, 0)
-    os.pwrite(fd, f"pid {os.getpid()} ({what})\n".encode(), 0)
+    try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"pid {os.getpid()} ({what})\n".encode(), 0)
+    except OSError as e:
+        os.close(fd)
+        raise ValueError(f"cannot write into {directory} ({e.strerror}); nothing was written") from None
     _held[directory] = [fd, 1]
 
 
@@ -126,8 +135,16 @@ def require_new(directory: Path, flag: str = "--out") -> None:
     held = sorted(p.name for p in directory.iterdir() if p.name != LOCK_FILE)
     if held:
         shown = ", ".join(held[:4]) + (", ..." if len(held) > 4 else "")
-        is_run = any((directory / name).exists() for name in ("config.json", "checkpoint.pt"))
-        hint = f"it holds a run: resume it with --resume {directory}" if is_run else "it is not a run directory"
+        if (directory / "checkpoint.pt").exists():
+            hint = f"it holds a run: resume it with --resume {directory}"
+        elif (directory / "policy.pt").exists():
+            hint = ("it holds a trained run whose checkpoint was removed (a finished sweep run: it cannot be "
+                    "extended)")  # fmt: skip
+        elif (directory / "config.json").exists():
+            hint = (f"it holds a run stopped before its first checkpoint, which cannot be resumed: remove it "
+                    f"(rm -r {directory}) and train again")  # fmt: skip
+        else:
+            hint = "it is not a run directory"
         raise ValueError(f"{flag} {directory} is not empty ({shown}): {hint}, or choose another {flag}")
 
 

@@ -48,7 +48,7 @@ from deep.agent.replay import ReplayBuffer
 from deep.agent.update import METRICS, TargetSpec, target_spec
 from deep.config import PROCESS_FIELDS, Hyperparameters, RunConfig, check_stackable, discounted_budget
 from deep.figures import curves
-from deep.io import ERROR_FILE, CsvLog, atomic_text, utc, write_error
+from deep.io import ERROR_FILE, CsvLog, atomic_text, prefix_digest, utc, write_error
 from deep.run import board, hardware, rundir
 from deep.run.checkpoint import atomic_torch_save_all, load_checkpoint
 from deep.run.process import BlockMeter
@@ -156,10 +156,12 @@ class Run:
             "obs_mean": self.learner.obs_mean[k].cpu().clone(),
             "obs_std": self.learner.obs_std[k].cpu().clone(),
             "step": self.step,
+            "run": self.configs[k].fingerprint(),
         }
 
-    def state_dict(self, k: int, log_sizes: dict[str, int]) -> dict:
-        """Member k's full state in the single-run checkpoint format."""
+    def state_dict(self, k: int, log_sizes: dict[str, int], log_digests: dict[str, str]) -> dict:
+        """Member k's full state in the single-run checkpoint format; the CSV logs' sizes and digests
+        (deep.io.prefix_digest) at this step."""
         c = self.collector
         return {
             "config": asdict(self.configs[k]),
@@ -171,6 +173,7 @@ class Run:
                           "actor_generator": self.actor.generators[k].get_state()},
             "rng": {"python": random.getstate(), "numpy": numpy_rng_state(), "torch": torch.get_rng_state()},
             "log_sizes": log_sizes,
+            "log_digests": log_digests,
             **({self.extension.key: self.extension.state_dict()} if self.extension.key else {}),
         }  # fmt: skip
 
@@ -325,6 +328,10 @@ def check_checkpoint(config: RunConfig, run_dir: Path, state: dict) -> None:
         if actual < size:
             raise ValueError(f"{log} holds {actual} bytes, fewer than the {size} its checkpoint recorded: it is not "
                              "that checkpoint's log; nothing was changed")  # fmt: skip
+        recorded = state.get("log_digests", {}).get(name)  # checkpoints from before digests: sizes only
+        if recorded is not None and prefix_digest(log, size) != recorded:
+            raise ValueError(f"{log} differs from the log its checkpoint recorded (its first {size} bytes): the "
+                             "checkpoint is of another history of this run; nothing was changed")  # fmt: skip
 
 
 def config_record(config: RunConfig, run_dir: Path, seeds: Sequence[int], resumed_from: int | None) -> dict:
@@ -333,7 +340,7 @@ def config_record(config: RunConfig, run_dir: Path, seeds: Sequence[int], resume
     previous = json.loads((Path(run_dir) / "config.json").read_text()) if resumed_from is not None else {}
     machine = {**hardware.describe(config.device), "torch_threads": torch.get_num_threads()}
     history = list(previous.get("resume_history", []))
-    if resumed_from is not None:
+    if resumed_from is not None and resumed_from < config.steps:  # a resume with nothing to train is no part
         history.append({"time": utc(time.time()), "from_step": resumed_from,
                         "previous_steps": previous.get("steps"), "steps": config.steps, "commit": rundir.source_commit(),
                         "hardware": machine})  # fmt: skip
@@ -465,12 +472,16 @@ def _train(configs: list[RunConfig], run_dirs: list[Path], states: list[dict] | 
                 postfix["upd/s"] = f"{shown['updates_per_s'] * len(configs):.1f}"
                 bar.set_postfix(postfix, refresh=False)
             if run.active and run.checkpoint_due():
-                files = []
+                policies, checkpoints = [], []
                 for k in run.active:
                     sizes = {"episodes": episode_logs[k].size(), "blocks": block_logs[k].size()}
-                    files += [(run_dirs[k] / "checkpoint.pt", run.state_dict(k, sizes)),
-                              (run_dirs[k] / "policy.pt", run.policy_state(k))]  # fmt: skip
-                atomic_torch_save_all(files)  # all members' files appear together
+                    digests = {name: prefix_digest(logs[k][name], size) for name, size in sizes.items()}
+                    policies.append((run_dirs[k] / "policy.pt", run.policy_state(k)))
+                    checkpoints.append((run_dirs[k] / "checkpoint.pt", run.state_dict(k, sizes, digests)))
+                # Written together, renamed policies first: a kill between the renames leaves a policy ahead
+                # of its checkpoint, which the resume retrains to and rewrites, never a checkpoint ahead of
+                # its policy (a finished run whose policy.pt would be an older step's).
+                atomic_torch_save_all(policies + checkpoints)
                 run.last_checkpoint = run.step
             for k in run.active:
                 plots[k].update()  # training.png, at most once per block and per PLOT_EVERY_SECONDS

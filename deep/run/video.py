@@ -27,6 +27,8 @@ from __future__ import annotations
 
 import argparse
 import copy
+import errno
+import gc
 import importlib
 import os
 import sys
@@ -38,7 +40,7 @@ import numpy as np
 
 from deep import envs
 from deep.envs.env import constraint_cost
-from deep.io import atomic_write
+from deep.io import NEARLY_FULL, atomic_write, free_bytes
 from deep.run import rundir
 from deep.seeding import stream_seed
 
@@ -416,14 +418,46 @@ def write_frames(path: Path, images: Iterator[np.ndarray], fps: float, total: in
                                         macro_block_size=16, pixelformat="yuv420p")  # fmt: skip
         else:  # Pillow; frames are quantized to 256 colours as they come (1 byte per pixel held)
             writer = imageio.get_writer(tmp, mode="I", duration=1000.0 / fps, loop=0, bits=8)
-        with writer, tqdm(total=total, unit="frame", disable=not progress, dynamic_ncols=True) as bar:
-            for image in images:
-                writer.append_data(image)
-                count += 1
-                bar.update(1)
+        failure = None
+        try:
+            with writer, tqdm(total=total, unit="frame", disable=not progress, dynamic_ncols=True) as bar:
+                for image in images:
+                    writer.append_data(image)
+                    count += 1
+                    bar.update(1)
+        except OSError as e:  # a full disk: re-raised below, once the writer is gone
+            failure = OSError(e.errno, e.strerror, str(tmp))
+        if failure is not None:
+            # The writer's file cannot be flushed: its finalizers would print "Exception ignored"
+            # tracebacks after the one-line error. Finalize it here, with those reports silenced.
+            hook, sys.unraisablehook = sys.unraisablehook, lambda unraisable: None
+            try:
+                del writer
+                gc.collect()
+            finally:
+                sys.unraisablehook = hook
+            raise failure
+        if suffix == ".mp4" and not mp4_complete(tmp):  # ffmpeg reports a failed trailer only on its stderr
+            raise OSError(errno.ENOSPC if free_bytes(tmp.parent) < NEARLY_FULL else errno.EIO,
+                          "ffmpeg left the video incomplete", str(tmp))  # fmt: skip
 
     atomic_write(path, write, suffix=f".tmp{suffix}")
     return count
+
+
+def mp4_complete(path: Path) -> bool:
+    """Whether the MP4 file's top-level boxes (4-byte big-endian size, 4-byte type) run exactly to its
+    end and include the index ("moov") that ffmpeg writes last: a write cut short fails one of these."""
+    data, position, types = Path(path).read_bytes(), 0, set()
+    while position + 8 <= len(data):
+        size, kind = int.from_bytes(data[position:position + 4], "big"), data[position + 4:position + 8]
+        if size == 1 and position + 16 <= len(data):  # a 64-bit size follows the type
+            size = int.from_bytes(data[position + 8:position + 16], "big")
+        if size < 8:
+            return False
+        types.add(kind)
+        position += size
+    return position == len(data) and b"moov" in types
 
 
 def video(run_dir: Path, settings: VideoSettings, out: Path | None = None, progress: bool = True) -> Path:

@@ -76,6 +76,7 @@ from deep.io import (
     atomic_csv,
     atomic_text,
     atomic_write,
+    file_digest,
     integer,
     number,
     optional_number,
@@ -812,9 +813,18 @@ def stale_evaluation(run_dir: Path, done: Mapping, spec: RunSpec) -> str | None:
     """Why a finished run's evaluation cannot be averaged with its study's (evaluated with another
     protocol than its study's, or another policy than the run's last, i.e. before an extension),
     from the evaluation.json beside it; None when it can (or when none was recorded)."""
-    protocol = read_json(run_dir / Path(done["evaluation"]).with_suffix(".json"))
+    table = run_dir / done["evaluation"]
+    record = table.with_suffix(".json")
+    protocol = read_json(record)
+    if not table.is_file():
+        return f"its evaluation {table} is missing (an evaluation cut short, or moved aside by a forced one)"
     if protocol is None:
         return None
+    if "csv_sha256" in protocol and file_digest(table) != protocol["csv_sha256"]:
+        return f"{record} does not describe the {table.name} beside it (an evaluation cut short)"
+    config = read_config(run_dir)
+    if config is not None and protocol.get("run", config.fingerprint()) != config.fingerprint():
+        return f"evaluated the policy of another run ({record} records run {protocol['run']})"
     why = evaluation_mismatch(protocol, spec.evaluate, spec.task, run_length(run_dir, spec))
     return f"evaluated with {'; '.join(why)}" if why else None
 

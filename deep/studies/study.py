@@ -19,7 +19,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from deep.config import ALGOS, EvalSettings, RunConfig
+from deep.config import ALGOS, EvalSettings, RunConfig, takes
 from deep.envs.tasks import task_spec
 
 try:
@@ -214,26 +214,29 @@ def validate_study(study: Study) -> Study:
     return study
 
 
-# The TOML types each annotation of RunConfig / EvalSettings / Resources accepts (bool is not an int here).
-ACCEPTED = {"int": (int,), "float": (int, float), "bool": (bool,), "str": (str,), "float | None": (int, float),
-            "int | None": (int,), "str | None": (str,)}  # fmt: skip
-
-
-def _is(value: Any, types: tuple[type, ...]) -> bool:
-    return isinstance(value, types) and not (isinstance(value, bool) and bool not in types)
+def _is_int(value: Any) -> bool:
+    return takes("int", value)
 
 
 def check_types(section: str, values: Mapping[str, Any], cls) -> None:
-    """Raise ValueError naming the first value of ``section`` whose TOML type ``cls``'s field does not take."""
-    annotations = {f.name: f.type for f in dataclasses.fields(cls)}
+    """Raise ValueError naming the first value of ``section`` whose TOML type ``cls``'s field does not
+    take (deep.config.takes, the rule RunConfig.validate applies)."""
+    annotations = {f.name: str(f.type) for f in dataclasses.fields(cls)}
     for key, value in values.items():
-        types = ACCEPTED.get(annotations.get(key, ""), ())
-        if types and not _is(value, types):
+        if key in annotations and not takes(annotations[key], value):
             raise ValueError(f"study: {section} {key} must be of type {annotations[key]}, got {value!r}")
 
 
-def _list_of(key: str, value: Any, types: tuple[type, ...], what: str) -> tuple:
-    if not isinstance(value, list) or not all(_is(v, types) for v in value):
+def _table(data: Mapping[str, Any], key: str) -> dict:
+    """The study's [key] table (empty if absent); ValueError unless it is one."""
+    value = data.get(key, {})
+    if not isinstance(value, dict):
+        raise ValueError(f"study: {key} must be a table ([{key}] with settings under it), got {value!r}")
+    return dict(value)
+
+
+def _list_of(key: str, value: Any, annotation: str, what: str) -> tuple:
+    if not isinstance(value, list) or not all(takes(annotation, v) for v in value):
         raise ValueError(f"study: {key} must be a list of {what}, got {value!r}")
     return tuple(value)
 
@@ -243,28 +246,31 @@ def parse_study(data: Mapping[str, Any], name: str = "study") -> Study:
     value's type is checked: nothing is truncated or coerced silently."""
     _check_keys("the top level", data, STUDY_KEYS)
     seeds = data.get("seeds", 1)
-    if _is(seeds, (int,)):
+    if _is_int(seeds):
         seeds = tuple(range(seeds))
-    elif isinstance(seeds, list) and all(_is(s, (int,)) for s in seeds):
+    elif isinstance(seeds, list) and all(_is_int(s) for s in seeds):
         seeds = tuple(seeds)
     else:
         raise ValueError(f"study: seeds must be a count (an integer) or a list of integer seeds, got {seeds!r}")
-    if not _is(data.get("steps", 1), (int,)):
+    if not _is_int(data.get("steps", 1)):
         raise ValueError(f"study: steps must be an integer, got {data['steps']!r}")
-    tasks = _list_of("tasks", data.get("tasks", []), (str,), "task names")
-    algos = _list_of("algos", data.get("algos", []), (str,), "algorithm names")
-    axes = data.get("axes", {})
+    tasks = _list_of("tasks", data.get("tasks", []), "str", "task names")
+    algos = _list_of("algos", data.get("algos", []), "str", "algorithm names")
+    axes = _table(data, "axes")
     for axis, values in axes.items():
         if not isinstance(values, list):
             raise ValueError(f"study: axis {axis} must be a list of values, got {values!r}")
         for value in values:
             check_types("[axes]", {axis: value}, RunConfig)
-    sweep = dict(data.get("sweep", {}))
+    sweep = _table(data, "sweep")
     _check_keys("[sweep]", sweep, ("keep_checkpoints",))
-    resources_ = dict(data.get("resources", {}))
+    if not takes("bool", sweep.get("keep_checkpoints", False)):
+        raise ValueError(f"study: [sweep] keep_checkpoints must be true or false, got {sweep['keep_checkpoints']!r}")
+    resources_ = _table(data, "resources")
     _check_keys("[resources]", resources_, [f.name for f in dataclasses.fields(Resources)])
-    for section, values, cls in (("[train]", data.get("train", {}), RunConfig),
-                                 ("[evaluate]", data.get("evaluate", {}), EvalSettings),
+    train, evaluate = _table(data, "train"), _table(data, "evaluate")
+    for section, values, cls in (("[train]", train, RunConfig),
+                                 ("[evaluate]", evaluate, EvalSettings),
                                  ("[resources]", resources_, Resources)):  # fmt: skip
         check_types(section, values, cls)
     study = Study(
@@ -275,10 +281,10 @@ def parse_study(data: Mapping[str, Any], name: str = "study") -> Study:
         seeds=seeds,
         steps=data.get("steps", 1_000_000),
         axes={k: tuple(v) for k, v in axes.items()},
-        train=dict(data.get("train", {})),
-        evaluate=dict(data.get("evaluate", {})),
+        train=train,
+        evaluate=evaluate,
         resources=Resources(**resources_),
-        keep_checkpoints=bool(sweep.get("keep_checkpoints", False)),
+        keep_checkpoints=sweep.get("keep_checkpoints", False),
     )
     return validate_study(study)
 

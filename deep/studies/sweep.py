@@ -61,7 +61,7 @@ from tqdm import tqdm
 from deep.config import EvalSettings, RunConfig
 from deep.io import ERROR_FILE, UTC_FORMAT, append_row, atomic_text, utc, write_error
 from deep.run import hardware, rundir
-from deep.run.process import busy_cpus, keep_freed_memory, threads_for, usable_cpus
+from deep.run.process import busy_cpus, die_with_parent, keep_freed_memory, threads_for, usable_cpus
 from deep.studies.study import Resources, RunSpec, Study, load_study, select, shipped_studies
 
 SPEC_FILE, DONE_FILE, LOG_FILE, PARTS_FILE = "spec.json", "done.json", "worker.log", "parts.csv"
@@ -271,8 +271,21 @@ class EachRun:
         return errors
 
 
+def remove_spare_checkpoint(run_dir: Path) -> None:
+    """Remove a finished run's checkpoint, left by a close-out killed between its done.json and the
+    removal (a sweep without keep_checkpoints keeps only policy.pt; the checkpoint holds the replay
+    buffer, ~GB at 1e6 steps)."""
+    (Path(run_dir) / "checkpoint.pt").unlink(missing_ok=True)
+
+
 def record_failure(run_dir: Path, spec: RunSpec, error: str) -> Outcome:
-    write_error(run_dir, error, run_id=spec.run_id)
+    """A failed Outcome, its error saved in run_dir/error.json, unless another live process holds the
+    run directory (a worker of an earlier sweep): then nothing is written and the Outcome says so."""
+    try:
+        with rundir.exclusive([run_dir], "ramu sweep"):
+            write_error(run_dir, error, run_id=spec.run_id)
+    except rundir.RunDirectoryBusy as busy:
+        return Outcome(spec.run_id, "failed", error=f"not written: {busy}")
     return Outcome(spec.run_id, "failed", error=error)
 
 
@@ -288,8 +301,8 @@ def execute_group(specs: Sequence[RunSpec], run_dirs: Sequence[Path | str], runn
     todo: list[tuple[RunSpec, Path]] = []
     for spec, run_dir in zip(specs, run_dirs):
         if is_finished(run_dir, spec):
-            if not keep_checkpoint:  # a close-out killed after done.json, before the checkpoint went
-                (run_dir / "checkpoint.pt").unlink(missing_ok=True)
+            if not keep_checkpoint:
+                remove_spare_checkpoint(run_dir)
             outcomes[spec.run_id] = Outcome(spec.run_id, "skipped")
             continue
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -345,9 +358,22 @@ def outcome_after_exit(run_dir: Path, spec: RunSpec, exitcode: int | None) -> Ou
 
 
 def _process_main(specs: Sequence[RunSpec], run_dirs: Sequence[str], runner: Runner, resources: Resources,
-                  keep: bool, placement: Placement | None = None) -> list[Outcome]:  # fmt: skip
+                  keep: bool, placement: Placement | None = None, parent_pid: int | None = None) -> list[Outcome]:  # fmt: skip
     """Entry point of a worker process (local or Ray, one per group): output goes to the first run's
-    worker.log; the others' worker.log says where."""
+    worker.log; the others' worker.log says where. ``parent_pid`` (the local backend's sweep): the
+    worker dies with it (die_with_parent). The runs' directories stay locked for the worker's life;
+    if another live process holds one, the worker writes nothing and exits."""
+    if parent_pid is not None:
+        die_with_parent(parent_pid)
+    try:
+        with rundir.exclusive([Path(d) for d in run_dirs], "ramu sweep worker"):
+            return _worker(specs, run_dirs, runner, resources, keep, placement)
+    except rundir.RunDirectoryBusy as busy:
+        return [Outcome(spec.run_id, "failed", error=f"not written: {busy}") for spec in specs]
+
+
+def _worker(specs: Sequence[RunSpec], run_dirs: Sequence[str], runner: Runner, resources: Resources,
+            keep: bool, placement: Placement | None) -> list[Outcome]:  # fmt: skip
     keep_freed_memory()
     for i, run_dir in enumerate(run_dirs):
         Path(run_dir).mkdir(parents=True, exist_ok=True)
@@ -420,7 +446,7 @@ def run_local(groups: Sequence[Sequence[RunSpec]], out: Path, runner: Runner, re
         while queue or running:
             while queue and len(running) < placement.processes:
                 group = queue.pop(0)
-                args = (group, [str(run_dir_of(out, s)) for s in group], runner, resources, keep, placement)
+                args = (group, [str(run_dir_of(out, s)) for s in group], runner, resources, keep, placement, os.getpid())
                 process = context.Process(target=_process_main, args=args, name=group[0].run_id)
                 process.start()
                 running[process.sentinel] = (group, process)
@@ -520,6 +546,8 @@ def _sweep(study: Study, out: Path, specs: Sequence[RunSpec], backend: str, work
     todo = []
     for spec in specs:
         if is_finished(run_dir_of(out, spec), spec):
+            if not study.keep_checkpoints:
+                remove_spare_checkpoint(run_dir_of(out, spec))
             bar.finish(Outcome(spec.run_id, "skipped"))
         else:
             todo.append(spec)
