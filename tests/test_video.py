@@ -299,3 +299,14 @@ def test_a_full_disk_while_encoding_gives_one_line_and_no_finalizer_tracebacks(r
     assert "No space left on device" in err or "no space left" in err
     assert "Exception ignored" not in err and "Traceback" not in err and not unraisable, (err, unraisable)
     assert not (tmp_path / "v.gif").exists()
+
+
+def test_an_existing_video_is_replaced_only_when_forced_and_kept_beside(run_dir, tmp_path, capsys):
+    out = tmp_path / "v.gif"
+    out.write_bytes(b"an earlier video")
+    with pytest.raises(SystemExit):
+        main(["video", str(run_dir), "--out", str(out), "--steps", "3", "--no-progress"])
+    assert "exists; nothing was written" in capsys.readouterr().err and out.read_bytes() == b"an earlier video"
+    assert main(["video", str(run_dir), "--out", str(out), "--steps", "3", "--no-progress", "--force"]) == 0
+    (kept,) = tmp_path.glob("v.gif.previous-*")
+    assert kept.read_bytes() == b"an earlier video" and out.read_bytes()[:3] == b"GIF"

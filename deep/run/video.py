@@ -32,6 +32,7 @@ import gc
 import importlib
 import os
 import sys
+import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,7 +41,7 @@ import numpy as np
 
 from deep import envs
 from deep.envs.env import constraint_cost
-from deep.io import NEARLY_FULL, atomic_write, free_bytes
+from deep.io import NEARLY_FULL, atomic_write, free_bytes, utc
 from deep.run import rundir
 from deep.seeding import stream_seed
 
@@ -460,15 +461,18 @@ def mp4_complete(path: Path) -> bool:
     return position == len(data) and b"moov" in types
 
 
-def video(run_dir: Path, settings: VideoSettings, out: Path | None = None, progress: bool = True) -> Path:
+def video(run_dir: Path, settings: VideoSettings, out: Path | None = None, progress: bool = True,
+          force: bool = False) -> Path:  # fmt: skip
     """Film the run's policy (see the module docstring); returns the file written. Every check (run
-    directory, values, output format, rendering) happens before anything is written."""
+    directory, values, output format, rendering) happens before anything is written. An existing
+    video at ``out`` is refused unless ``force``, which keeps it beside the new one (NAME.previous-UTC)."""
     from deep.run.evaluate import load_actor  # deferred: torch import
 
     settings.validate()
     config, actor, _ = load_actor(Path(run_dir))
     values = tile_values(config.task, settings.values)
     out = output_path(run_dir, out)
+    refuse_existing(out, force)
     select_gl_backend()
     probe = envs.make(config.task, render_mode="rgb_array")
     probe.reset(seed=0)
@@ -477,8 +481,19 @@ def video(run_dir: Path, settings: VideoSettings, out: Path | None = None, progr
     probe.close()
     out.parent.mkdir(parents=True, exist_ok=True)
     with rundir.exclusive([rundir.writer_directory(run_dir, out.parent)], "ramu video"):
-        write_frames(out, frames(config, actor, values, settings), fps, settings.episodes * settings.steps, progress)
+        refuse_existing(out, force)  # again, now under the lock
+        images = frames(config, actor, values, settings)
+        if force:  # moved aside only now: every check has passed
+            rundir.keep_previous([out], utc(time.time()))
+        write_frames(out, images, fps, settings.episodes * settings.steps, progress)
     return out
+
+
+def refuse_existing(out: Path, force: bool) -> None:
+    """Refuse to replace an existing video unless ``force`` (its suffix is checked: never a run's own file)."""
+    if out.exists() and not force:
+        raise ValueError(f"--out {out} exists; nothing was written: --force replaces it (keeping the old one "
+                         f"beside it as {out.name}.previous-UTC) or give another --out")  # fmt: skip
 
 
 # --- command line --------------------------------------------------------------------------------
@@ -486,7 +501,7 @@ def run_command(args: argparse.Namespace) -> int:
     """Handler of ``ramu video``."""
     settings = VideoSettings(tuple(args.values) if args.values else None, args.episodes, args.steps, args.seed,
                              args.deterministic, args.fps)  # fmt: skip
-    print(f"video: {video(args.run_dir, settings, args.out, progress=not args.no_progress)}")
+    print(f"video: {video(args.run_dir, settings, args.out, progress=not args.no_progress, force=args.force)}")
     return 0
 
 
@@ -502,5 +517,7 @@ def add_subcommands(subparsers) -> None:
     parser.add_argument("--deterministic", action="store_true", help="mean action instead of sampling")
     parser.add_argument("--fps", type=float, default=None, help="frames per second (default: real time)")
     parser.add_argument("--out", type=Path, default=None, help="FILE.mp4 or FILE.gif (default RUN_DIR/video.mp4)")
+    parser.add_argument("--force", action="store_true",
+                        help="replace an existing --out, keeping the old one beside it (NAME.previous-UTC)")
     parser.add_argument("--no-progress", action="store_true")
     parser.set_defaults(func=run_command)
