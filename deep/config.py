@@ -52,6 +52,20 @@ ALGORITHMS = {
     "adv": Algorithm("safe", adversary=True),
 }
 ALGOS = tuple(ALGORITHMS)
+# The settings only some algorithms take, by the Algorithm attribute that says which.
+ALGORITHM_FIELDS = {"risk_reward": "risk", "risk_cost": "risk", "risk_weighting": "risk", "eps": "perturbed",
+                    "samples": "perturbed"}  # fmt: skip
+
+
+def takes_setting(algo: str, name: str) -> bool:
+    """Whether runs of ``algo`` use the RunConfig setting ``name`` (ALGORITHM_FIELDS; all others: yes)."""
+    uses = ALGORITHM_FIELDS.get(name)
+    return uses is None or bool(getattr(ALGORITHMS[algo], uses))
+
+
+def algos_taking(name: str) -> list[str]:
+    """The algorithms whose runs use the setting ``name``."""
+    return [a for a in ALGOS if takes_setting(a, name)]
 PRECISIONS = ("fp32", "bf16")  # compute dtype of the update's network passes (deep/agent/update.py)
 # What a run may ask for: "auto" is bf16 where it is native, else fp32 (deep/run/hardware.py), resolved when
 # the run starts and recorded in its config.json.
@@ -165,10 +179,38 @@ def register_distortion(distortion: ramu_ref.Distortion) -> str:
     return USER_PREFIX + distortion.name
 
 
+def import_distortion(name: str) -> ramu_ref.Distortion:
+    """The user distortion "MODULE:ATTR" names: ATTR of the importable module MODULE, a
+    ramu_ref.Distortion or a vectorized g (checked by ramu_ref.distortion, named "MODULE:ATTR").
+    Any process can resolve it, so sweeps, workers and resumes take it like a built-in."""
+    module_name, _, attr = name.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as e:
+        raise ValueError(f"user:{name}: cannot import the module {module_name!r} ({e}); it must be importable "
+                         "(on PYTHONPATH, or installed) where the run trains") from None  # fmt: skip
+    if not hasattr(module, attr):
+        raise ValueError(f"user:{name}: the module {module_name!r} has no {attr!r}")
+    found = getattr(module, attr)
+    return found if isinstance(found, ramu_ref.Distortion) else ramu_ref.distortion(found, name)
+
+
+def distortion_fingerprint(distortion: ramu_ref.Distortion) -> str:
+    """A digest of g's values on a fine grid of [0, 1] (10,001 points, to 12 digits): a user distortion
+    is recorded by name, and this tells whether the g behind the name is still the run's."""
+    values = np.asarray(distortion.g(np.linspace(0.0, 1.0, 10_001)), dtype=np.float64)
+    return hashlib.sha256(np.round(values, 12).tobytes()).hexdigest()[:16]
+
+
 def resolve_distortion(spec: str) -> ramu_ref.Distortion:
-    """The distortion of a recorded spec: a built-in (``ramu_ref.parse_distortion``) or a registered one."""
+    """The distortion of a recorded spec: a built-in (``ramu_ref.parse_distortion``), a user one by
+    module ("user:MODULE:ATTR", import_distortion) or a registered one ("user:NAME")."""
     if isinstance(spec, str) and spec.startswith(USER_PREFIX):
         name = spec.removeprefix(USER_PREFIX)
+        if ":" in name:
+            if name not in USER_DISTORTIONS:
+                USER_DISTORTIONS[name] = import_distortion(name)
+            return USER_DISTORTIONS[name]
         if name not in USER_DISTORTIONS:
             raise ValueError(f"{spec!r} is a user distortion that this process does not know: call "
                              f"deep.config.register_distortion(ramu_ref.distortion(g, {name!r})) with the run's g "
@@ -300,13 +342,11 @@ class RunConfig:
             if self.init_log_alpha_std != RunConfig.init_log_alpha_std:
                 raise ValueError("--init-log-alpha-std is a paper-mode knob; --fidelity reference starts the std "
                                  f"dual at the authors' {REFERENCE['init_log_alpha_std']:g}")  # fmt: skip
-        for flags, uses in ((("risk_reward", "risk_cost"), "risk"), (("risk_weighting",), "risk"),
-                             (("eps", "samples"), "perturbed")):  # fmt: skip
+        for flags in (("risk_reward", "risk_cost"), ("risk_weighting",), ("eps", "samples")):
             given = [f for f in flags if getattr(self, f) != getattr(RunConfig, f)]
-            if given and not getattr(self.algorithm, uses):
-                users = " or ".join(a for a, spec in ALGORITHMS.items() if getattr(spec, uses))
+            if given and not takes_setting(self.algo, flags[0]):
                 names = "/".join(f"--{f.replace('_', '-')}" for f in flags)
-                raise ValueError(f"{names} apply to --algo {users} only, not {self.algo}")
+                raise ValueError(f"{names} apply to --algo {' or '.join(algos_taking(flags[0]))} only, not {self.algo}")
         return self
 
     def randomization(self) -> dict[str, tuple[float, float]] | None:
@@ -315,8 +355,16 @@ class RunConfig:
         return None if which is None else getattr(envs.TASKS[self.task], which).as_randomization()
 
     def record(self) -> dict:
-        """config.json's content: the fields, plus the derived training randomization (null if none)."""
-        return {**asdict(self), "randomization": self.randomization()}
+        """config.json's content: the fields, plus the derived training randomization (null if none) and
+        the fingerprint of each user distortion the run uses (distortion_fingerprint)."""
+        return {**asdict(self), "randomization": self.randomization(), "user_distortions": self.user_distortions()}
+
+    def user_distortions(self) -> dict[str, str]:
+        """{field: distortion_fingerprint} of the risk settings that name a user distortion the run uses."""
+        if not self.algorithm.risk:
+            return {}
+        return {name: distortion_fingerprint(resolve_distortion(getattr(self, name)))
+                for name in ("risk_reward", "risk_cost") if getattr(self, name).startswith(USER_PREFIX)}  # fmt: skip
 
     def fingerprint(self) -> str:
         """A digest of what the run is: every field but the process fields and the length (those a

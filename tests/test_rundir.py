@@ -511,3 +511,19 @@ def test_an_unwritable_folder_gives_one_line(run, tmp_path, capsys, monkeypatch)
     monkeypatch.setattr(os, "open", lambda path, *a, **k: (_ for _ in ()).throw(PermissionError(13, "Permission denied"))
                         if str(path).endswith(rundir.LOCK_FILE) else real_open(path, *a, **k))  # fmt: skip
     assert "cannot write into" in refused(["sweep", study_file(tmp_path, ""), "--out", str(tmp_path / "s")], capsys)
+
+
+def test_a_user_distortion_changed_behind_its_name_is_refused_on_resume(tmp_path, capsys, monkeypatch):
+    import ramu_ref
+    from deep import config
+
+    monkeypatch.setattr(config, "USER_DISTORTIONS", {})
+    config.register_distortion(ramu_ref.distortion(lambda u: u**0.5, "mine"))
+    run = tmp_path / "run"
+    assert main(["train", "cartpole_swingup", "--algo", "ramu", "--risk-cost", "user:mine", *TINY, "--out", str(run)]) == 0
+    config.USER_DISTORTIONS.clear()  # another process, where another g is registered under the name
+    config.register_distortion(ramu_ref.distortion(lambda u: u**0.3, "mine"))
+    before = files(run)
+    err = refused(["train", "--resume", str(run), "--steps", "250", "--no-progress"], capsys)
+    assert "--risk-cost user:mine: its g is not the one this run trained with" in err
+    assert files(run) == before

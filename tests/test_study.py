@@ -187,3 +187,21 @@ def test_unknown_study_name_lists_the_shipped_ones(tmp_path):
     bad.write_text("tasks = [")
     with pytest.raises(ValueError, match="invalid TOML"):
         load_study(bad)
+
+
+def test_an_axis_applies_to_the_algorithms_that_use_it_and_every_run_is_checked_before_any_starts():
+    study = parse_study({"tasks": ["cartpole_swingup"], "algos": ["safe", "ramu"], "seeds": [0], "steps": 10,
+                         "axes": {"risk_cost": ["wang:0.75", "cvar:0.5", "user:user_distortions:exp2"]},
+                         "train": {"eps": 0.05}})  # fmt: skip
+    runs = {r.run_id: r for r in study.runs()}
+    assert list(runs) == ["cartpole_swingup__safe__seed0", "cartpole_swingup__ramu__risk_costwang-0.75__seed0",
+                          "cartpole_swingup__ramu__risk_costcvar-0.5__seed0",
+                          "cartpole_swingup__ramu__risk_costuser-user_distortions-exp2__seed0"]  # fmt: skip
+    assert "eps" not in runs["cartpole_swingup__safe__seed0"].train  # a setting safe does not take
+    assert runs["cartpole_swingup__ramu__risk_costcvar-0.5__seed0"].train["eps"] == 0.05
+    with pytest.raises(ValueError, match=r"axis risk_cost applies to none of its algos \(safe\); it is used by ramu"):
+        parse_study({**GOOD, "algos": ["safe"], "axes": {"risk_cost": ["cvar:0.5"]}})
+    with pytest.raises(ValueError, match=r"run cartpole_swingup__ramu__risk_costcvar-2__seed0: --risk-cost"):
+        parse_study({**GOOD, "tasks": ["cartpole_swingup"], "algos": ["safe", "ramu"], "axes": {"risk_cost": ["cvar:2"]}})
+    with pytest.raises(ValueError, match=r"cannot import the module 'not_a_module'"):
+        parse_study({**GOOD, "algos": ["ramu"], "axes": {"risk_cost": ["user:not_a_module:g"]}})

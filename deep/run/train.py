@@ -318,6 +318,12 @@ def check_checkpoint(config: RunConfig, run_dir: Path, state: dict) -> None:
         if theirs != ours:
             raise ValueError(f"{path} belongs to another run: its {f.name} is {theirs!r}, config.json's is {ours!r}; "
                              "nothing was changed")  # fmt: skip
+    recorded = json.loads((Path(run_dir) / "config.json").read_text()).get("user_distortions") or {}
+    for name, fingerprint in config.user_distortions().items():
+        if recorded.get(name, fingerprint) != fingerprint:
+            raise ValueError(f"--{name.replace('_', '-')} {getattr(config, name)}: its g is not the one this run trained "
+                             f"with (fingerprint {fingerprint}, the run's {recorded[name]}); resuming would go on with "
+                             "other risk weights; nothing was changed: give the run's g that name again")  # fmt: skip
     step = int(state["collector"]["step"])
     if config.steps < step:
         raise ValueError(f"--steps {config.steps} is below the checkpoint's step {step} ({path}): a resume can only "

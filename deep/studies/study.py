@@ -19,7 +19,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from deep.config import ALGOS, EvalSettings, RunConfig, takes
+from deep.config import ALGOS, EvalSettings, RunConfig, algos_taking, takes, takes_setting
 from deep.envs.tasks import task_spec
 
 try:
@@ -152,15 +152,17 @@ def variant_label(algo: str, axes: Mapping[str, Any]) -> str:
 
 
 def expand(study: Study) -> list[RunSpec]:
-    """The study's runs in a deterministic order (see Study.runs)."""
-    axis_names = list(study.axes)
+    """The study's runs in a deterministic order (see Study.runs). An axis or [train] setting applies
+    to the algorithms that use it (deep.config.takes_setting): ``[axes] risk_cost = [...]`` with
+    algos safe and ramu gives one ramu run per value and one safe run, the baseline of them all."""
     runs = []
-    for seed, task, algo, *values in itertools.product(
-        study.seeds, study.tasks, study.algos, *(study.axes[k] for k in axis_names)
-    ):
-        axes = dict(zip(axis_names, values))
-        train = {**study.train, "task": task, "algo": algo, "seed": seed, "steps": study.steps, **axes}
-        runs.append(RunSpec(run_id(task, algo, seed, axes), train, dict(study.evaluate), axes))
+    for seed, task, algo in itertools.product(study.seeds, study.tasks, study.algos):
+        names = [k for k in study.axes if takes_setting(algo, k)]
+        settings = {k: v for k, v in study.train.items() if takes_setting(algo, k)}
+        for values in itertools.product(*(study.axes[k] for k in names)):
+            axes = dict(zip(names, values))
+            train = {**settings, "task": task, "algo": algo, "seed": seed, "steps": study.steps, **axes}
+            runs.append(RunSpec(run_id(task, algo, seed, axes), train, dict(study.evaluate), axes))
     return runs
 
 
@@ -210,7 +212,17 @@ def validate_study(study: Study) -> Study:
                                  f"same run id part {token.split('__')[2]!r} (numbers are written with 6 "
                                  "significant digits), so their runs would share a directory: make them differ there")
             shown[token] = value
+    for name in [*study.axes, *study.train]:
+        if not any(takes_setting(algo, name) for algo in study.algos):
+            kind = "axis" if name in study.axes else "[train] setting"
+            raise ValueError(f"study {study.name!r}: {kind} {name} applies to none of its algos "
+                             f"({', '.join(study.algos)}); it is used by {', '.join(algos_taking(name))}")  # fmt: skip
     study.resources.validate()
+    for spec in expand(study):  # every run as RunConfig.validate sees it, before any starts
+        try:
+            RunConfig(**spec.train).validate()
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"study {study.name!r}: run {spec.run_id}: {e}") from None
     return study
 
 

@@ -1,0 +1,8 @@
+"""User distortions importable by name ("user:user_distortions:exp2"), for the tests of study variations."""
+
+import numpy as np
+
+
+def exp2(u):
+    """The exponential distortion g(u) = (1 - e^(-2u)) / (1 - e^(-2)), concave."""
+    return (1.0 - np.exp(-2.0 * u)) / (1.0 - np.exp(-2.0))
