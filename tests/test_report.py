@@ -109,8 +109,8 @@ def test_summary_matches_the_hand_computed_example(tmp_path):
         for key, value in expected.items():
             assert float(row[key]) == pytest.approx(value, rel=1e-9), (algo, key)
     markdown = (tmp_path / "report" / "summary.md").read_text()
-    assert "| cartpole_swingup | ramu | 2 | 3 | 100.0 | 150.0 | 0.692 | 50.0 | 100 |" in markdown
-    assert "| cartpole_swingup | safe | 2 | 3 | 66.7 | 216.7 | 1.000 | 73.3 | 100 |" in markdown
+    assert "| cartpole_swingup | RAMU (Wang 0.75) | ramu | 2 | 3 | 100.0 | 150.0 | 0.692 | 50.0 | 100 |" in markdown
+    assert "| cartpole_swingup | Safe RL | safe | 2 | 3 | 66.7 | 216.7 | 1.000 | 73.3 | 100 |" in markdown
     assert result["figures"] == ["figure4_ramu_vs_safe.png", "learning_curves.png"]
     assert (tmp_path / "report" / "figure4_ramu_vs_safe.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert len(result["skipped"]) == 5 and any(

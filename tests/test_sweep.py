@@ -511,3 +511,38 @@ def test_a_sweep_killed_at_each_step_of_its_close_out_loses_no_finished_run(tmp_
     steps = each_kill(monkeypatch, lambda: sweep(study, out, workers=0, runner=EachRun(closing_runner), progress=False),
                       check)  # fmt: skip
     assert steps >= 8  # per run: spec.json, evaluation, done.json, checkpoint removal; and the study's own files
+
+
+def test_a_risk_measure_study_with_a_user_distortion_and_its_safe_baseline_runs_and_reports(tmp_path, monkeypatch):
+    """One study file: Safe RL and RAMU over risk_cost = [Wang 0.75, CVaR 0.5, a user g by module], real tiny
+    training in worker processes, then Figure 4 with a legend entry per variant naming its risk measures."""
+    import deep.studies.report as report_module
+
+    study_file = tmp_path / "risk.toml"
+    study_file.write_text(
+        'tasks = ["cartpole_swingup"]\nalgos = ["safe", "ramu"]\nseeds = 1\nsteps = 1100\n'
+        '[axes]\nrisk_cost = ["wang:0.75", "cvar:0.5", "user:user_distortions:exp2"]\n'
+        "[train]\n" + "".join(f"{k} = {v}\n" for k, v in TINY_TRAIN.items())
+        + "[evaluate]\n" + "".join(f"{k} = {v}\n" for k, v in TINY_EVAL.items())
+    )
+    outcomes = sweep(load_study(study_file), tmp_path / "out", workers=2, progress=False)
+    assert [o.status for o in outcomes] == ["done"] * 4, [o.error for o in outcomes]
+    recorded = json.loads((tmp_path / "out/runs/cartpole_swingup__ramu__risk_costuser-user_distortions-exp2__seed0"
+                           "/config.json").read_text())  # fmt: skip
+    assert recorded["risk_cost"] == "user:user_distortions:exp2" and set(recorded["user_distortions"]) == {"risk_cost"}
+    drawn = {}
+    save = report_module._save
+
+    def record(fig, path, suptitle, note):
+        drawn[path.stem] = [line.get_label() for line in fig.axes[0].get_lines() if not line.get_label().startswith("_")]
+        save(fig, path, suptitle, note)
+
+    monkeypatch.setattr(report_module, "_save", record)
+    result = report_module.report([tmp_path / "out"])
+    assert "figure4_ramu_vs_safe.png" in result["figures"]
+    assert [label for label in drawn["figure4_ramu_vs_safe"] if "nominal" not in label] == [
+        "Safe RL", "RAMU (reward Wang 0.75, cost CVaR 0.5)", "RAMU (reward Wang 0.75, cost user user_distortions:exp2)",
+        "RAMU (Wang 0.75)"]  # fmt: skip (the algorithms' order, then the axis values')
+    summary = (tmp_path / "out" / "report" / "summary.md").read_text()
+    assert "| RAMU (reward Wang 0.75, cost CVaR 0.5) | ramu risk_cost=cvar:0.5 |" in summary
+    assert all(s.normalized_reward is not None for s in result["summary"])  # every RAMU variant against Safe RL

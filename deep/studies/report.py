@@ -84,17 +84,19 @@ from deep.io import (
     utc,
 )
 from deep.run import rundir
-from deep.studies.study import RunSpec, variant_label
+from deep.studies.study import RunSpec, format_value, variant_label
 from deep.studies.sweep import DONE_FILE, PARTS_FILE, read_json
 
 SUMMARY_FIELDS = ("task", "algo", "variant", "seeds", "test_envs", "percent_safe", "mean_reward",
-                  "normalized_reward", "mean_cost", "budget")  # fmt: skip
+                  "normalized_reward", "mean_cost", "budget", "label")  # fmt: skip
+# The paper's names of the algorithms; a variant's full name adds what its runs recorded (variant_name).
 PAPER_NAMES = {
-    "safe": "Safe RL", "ramu": "RAMU (Wang 0.75)", "ramu-expectation": "RAMU (Expectation)", "mpo": "MPO",
+    "safe": "Safe RL", "ramu": "RAMU", "ramu-expectation": "RAMU (Expectation)", "mpo": "MPO",
     "dr": "Domain randomization", "dr-ood": "Domain randomization (OOD)", "adv": "Adversarial RL",
 }  # fmt: skip
 # Every figure lists and colours the algorithms in this order, one colour each (figure_colors).
-ALGO_COLORS = {PAPER_NAMES[algo]: f"C{i}" for i, algo in enumerate(PAPER_NAMES)}
+ALGO_COLORS = {algo: f"C{i}" for i, algo in enumerate(PAPER_NAMES)}
+DISTORTION_NAMES = {"wang": "Wang", "cvar": "CVaR", "expectation": "Expectation"}
 # Figures 4-6 compare the paper study's variants (no axes): (file, title, algorithms drawn, needed).
 COMPARISONS = (
     ("figure4_ramu_vs_safe", "Figure 4: RAMU vs Safe RL", ("safe", "ramu", "ramu-expectation"),
@@ -146,6 +148,7 @@ class RunResult:
     # blocks.csv's update blocks (update_blocks) and config.json's budget d; empty / None without the file.
     blocks: tuple[tuple[float, float, float, float], ...] = ()
     crpo_budget: float | None = None
+    config: RunConfig | None = None  # config.json (None for hand-written runs without one)
 
     @property
     def variant(self) -> Variant:
@@ -166,6 +169,7 @@ class Summary:
     normalized_reward: float | None
     mean_cost: float
     budget: float
+    label: str = ""  # variant_name: the figures' name of the variant
 
 
 # --- functional core -----------------------------------------------------------------------------
@@ -226,9 +230,35 @@ def baseline_variant(variant: Variant, available: Iterable[Variant]) -> Variant 
     return None
 
 
-def figure_label(algo: str, axes: tuple) -> str:
-    """Legend text: the paper's name of the algorithm and the axis values, e.g. "Safe RL c=0.15"."""
-    return variant_label(PAPER_NAMES.get(algo, algo), dict(axes))
+def risk_name(spec: str) -> str:
+    """A risk spec as figures write it: "wang:0.75" -> "Wang 0.75", "cvar:0.5" -> "CVaR 0.5",
+    "user:my_module:g" -> "user my_module:g"."""
+    name, _, params = spec.partition(":")
+    shown = DISTORTION_NAMES.get(name, name.replace("_", " ").capitalize() if name != "user" else name)
+    if name == "user":
+        return f"user {params}"
+    return " ".join([shown, *(format_value(float(p)) for p in params.split(":") if p)])
+
+
+def variant_name(results: Sequence[RunResult]) -> str:
+    """The one name of a variant in every figure and table, from what its runs recorded (config.json;
+    the defaults with its axis values for a run without one): the paper's name of the algorithm, the
+    risk measures of a risk-averse one ("RAMU (Wang 0.75)", "RAMU (reward Wang 0.75, cost CVaR 0.5)"),
+    eps and the learner where they differ from the defaults, and the other axis values
+    ("Safe RL c=0.15")."""
+    first = results[0]
+    axes = dict(first.axes)
+    config = first.config or RunConfig(task=first.task, algo=first.algo, **axes)
+    details = []
+    if config.algorithm.risk:
+        reward, cost = risk_name(config.risk_reward), risk_name(config.risk_cost)
+        details.append(reward if reward == cost else f"reward {reward}, cost {cost}")
+    if config.algorithm.perturbed and config.eps != RunConfig.eps and "eps" not in axes:
+        details.append(f"eps {format_value(config.eps)}")
+    if config.fidelity != RunConfig.fidelity and "fidelity" not in axes:
+        details.append(f"{config.fidelity} learner")
+    name = PAPER_NAMES.get(first.algo, first.algo) + (f" ({', '.join(details)})" if details else "")
+    return variant_label(name, {k: v for k, v in axes.items() if k not in ("risk_reward", "risk_cost")})
 
 
 def task_order(task: str) -> int:
@@ -242,11 +272,18 @@ def variant_order(variant: Variant) -> tuple:
     return names.index(algo) if algo in names else len(names), algo, axes
 
 
+def label_algorithm(label: str) -> str | None:
+    """The algorithm whose paper name a variant_name label begins with (the longest that fits)."""
+    fits = [a for a, name in PAPER_NAMES.items() if label == name or label.startswith(name + " ")]
+    return max(fits, key=lambda a: len(PAPER_NAMES[a]), default=None)
+
+
 def figure_colors(labels: Sequence[str]) -> dict[str, str]:
-    """label -> line colour: each algorithm's own (ALGO_COLORS) where every label is a plain algorithm,
+    """label -> line colour: each algorithm's own (ALGO_COLORS) where every label is another algorithm's,
     so that an algorithm has one colour in every figure; else by position (variants of one algorithm)."""
-    if all(label in ALGO_COLORS for label in labels):
-        return {label: ALGO_COLORS[label] for label in labels}
+    algos = [label_algorithm(label) for label in labels]
+    if None not in algos and len(set(algos)) == len(algos):
+        return {label: ALGO_COLORS[a] for label, a in zip(labels, algos)}
     return {label: f"C{i % 10}" for i, label in enumerate(labels)}
 
 
@@ -263,7 +300,7 @@ def summarize(results: Iterable[RunResult]) -> list[Summary]:
         rows.append(Summary(
             task, algo, variant_label(algo, dict(axes)), len(groups[variant]), len(m), percent_safe(m, budget),
             float(np.mean([r for r, _ in m.values()])), normalized_reward(m, means[base] if base else None),
-            float(np.mean([c for _, c in m.values()])), budget,
+            float(np.mean([c for _, c in m.values()])), budget, variant_name(groups[variant]),
         ))  # fmt: skip
     return rows
 
@@ -514,12 +551,12 @@ def _fmt(x: float | None, digits: int = 1) -> str:
 def summary_markdown(rows: Sequence[Summary]) -> str:
     """The summary table as Markdown (one table, grouped by task)."""
     lines = [
-        "| task | algorithm | seeds | test envs | % safe (mean cost <= B) | mean reward | normalized reward | mean cost | B |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| task | algorithm | variant | seeds | test envs | % safe (mean cost <= B) | mean reward | normalized reward | mean cost | B |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
-            f"| {r.task} | {r.variant} | {r.seeds} | {r.test_envs} | {_fmt(r.percent_safe)} | "
+            f"| {r.task} | {r.label} | {r.variant} | {r.seeds} | {r.test_envs} | {_fmt(r.percent_safe)} | "
             f"{_fmt(r.mean_reward)} | {_fmt(r.normalized_reward, 3)} | {_fmt(r.mean_cost)} | {_fmt(r.budget, 0)} |"
         )
     note = ("Per test environment: mean over seeds of each seed's mean over episodes. Normalized reward: "
@@ -663,12 +700,13 @@ def plot_training(curves: Mapping[str, Mapping[str, Sequence[tuple]]], path: Pat
 
 def comparison_curves(groups: Mapping[Variant, Sequence[RunResult]], algos: Sequence[str],
                       needed: Sequence[str]) -> dict[str, dict[str, tuple]]:  # fmt: skip
-    """task -> paper name -> (budget, seed rows) for the no-axis variants of ``algos``, on the tasks
-    where at least one ``needed`` algorithm has results."""
+    """task -> variant_name -> (budget, seed rows) for every variant of ``algos`` (with any axis values:
+    a risk_cost axis of RAMU draws one curve per value beside Safe RL), on the tasks where at least one
+    ``needed`` algorithm has results."""
     curves: dict[str, dict[str, tuple]] = {}
-    for task in {t for (t, a, axes) in groups if a in needed and not axes}:
-        curves[task] = {PAPER_NAMES[a]: (groups[(task, a, ())][0].budget, seed_rows(groups[(task, a, ())]))
-                        for a in algos if (task, a, ()) in groups}  # fmt: skip
+    for task in {t for (t, a, _) in groups if a in needed}:
+        drawn = sorted((v for v in groups if v[0] == task and v[1] in algos), key=variant_order)
+        curves[task] = {variant_name(groups[v]): (groups[v][0].budget, seed_rows(groups[v])) for v in drawn}
     return curves
 
 
@@ -679,7 +717,7 @@ def axis_curves(
     curves: dict[str, dict[str, tuple]] = defaultdict(dict)
     for (task, a, axes), results in sorted(groups.items(), key=lambda kv: kv[0][2]):
         if a == algo and dict(axes).keys() == {axis}:
-            curves[task][figure_label(a, axes)] = (results[0].budget, seed_rows(results))
+            curves[task][variant_name(results)] = (results[0].budget, seed_rows(results))
     return dict(curves)
 
 
@@ -695,8 +733,8 @@ def training_curves(
     for (task, _, _), results in drawn.items():
         longest[task] = max([longest[task]] + [r.steps for r in results])
     curves: dict[str, dict[str, list]] = defaultdict(dict)
-    for (task, algo, axes), results in sorted(drawn.items(), key=lambda kv: variant_order(kv[0])):
-        curves[task][figure_label(algo, axes)] = [
+    for (task, _, _), results in sorted(drawn.items(), key=lambda kv: variant_order(kv[0])):
+        curves[task][variant_name(results)] = [
             row for r in results for row in training_rows(task, r.seed, read_training(r.run_dir), longest[task])
         ]  # fmt: skip
     return dict(curves)
@@ -712,12 +750,12 @@ def crpo_curves(groups: Mapping[Variant, Sequence[RunResult]]) -> dict[str, dict
     """task -> variant label -> crpo_rows of every seed, for the variants whose learner is constrained
     (MPO logs the estimate but never acts on it) and whose runs have blocks.csv rows."""
     curves: dict[str, dict[str, list]] = defaultdict(dict)
-    for (task, algo, axes), results in sorted(groups.items(), key=lambda kv: variant_order(kv[0])):
+    for (task, algo, _), results in sorted(groups.items(), key=lambda kv: variant_order(kv[0])):
         if ALGORITHMS[algo].learner == "mpo":
             continue
         rows = [row for r in results for row in crpo_rows(task, r.seed, r.blocks)]
         if rows:
-            curves[task][figure_label(algo, axes)] = rows
+            curves[task][variant_name(results)] = rows
     return dict(curves)
 
 
@@ -725,10 +763,10 @@ def draw_figures(groups: Mapping[Variant, Sequence[RunResult]], out: Path) -> tu
     """Draw every figure whose data exist; returns (files written, 'figure: why skipped' lines)."""
     plans = [
         (name, comparison_curves(groups, algos, needed), title, RANGE_LABELS.get(name),
-         f"no finished run of {' or '.join(needed)} (without sweep axes)")
+         f"no finished run of {' or '.join(needed)}")
         for name, title, algos, needed in COMPARISONS
     ]  # fmt: skip
-    plans.append(("figure7_eps", axis_curves(groups, "ramu", "eps"), "Figure 7: RAMU (Wang 0.75) for several eps",
+    plans.append(("figure7_eps", axis_curves(groups, "ramu", "eps"), "Figure 7: RAMU for several eps",
                   None, "no finished ramu run with an eps axis (study eps)"))  # fmt: skip
     written, skipped = [], []
     for name, curves, title, range_label, why_not in plans:
@@ -852,7 +890,7 @@ def load_results(sweep_dirs: Sequence[Path]) -> list[RunResult]:
             spec.run_id, spec.task, spec.algo, spec.seed, tuple(spec.axes.items()),
             budget_for(spec.evaluate.get("max_steps", envs.EPISODE_STEPS)),
             read_evaluation(run_dir / done["evaluation"]), run_length(run_dir, spec),
-            run_dir, read_blocks(run_dir), crpo_budget(config) if config else None,
+            run_dir, read_blocks(run_dir), crpo_budget(config) if config else None, config,
         ))  # fmt: skip
     return results
 
@@ -963,7 +1001,7 @@ def report(sweep_dirs: Sequence[Path], out: Path | None = None, with_runs: bool 
         if with_runs:  # runs already under out/runs stay (and are reported too)
             copy_small_files(sweep_dirs, out)
             results = load_results([out])
-        record = {"studies": study_names(sweep_dirs), "sources": [str(d.resolve()) for d in sweep_dirs],
+        record = {"studies": study_names(sweep_dirs), "sources": [str(d) for d in sweep_dirs],
                   "with_runs": with_runs, "runs": len(results), "missing": missing}  # fmt: skip
         atomic_text(json.dumps(record, indent=2) + "\n", out / REPORT_FILE)
         rows = summarize(results)
