@@ -182,8 +182,14 @@ def register_distortion(distortion: ramu_ref.Distortion) -> str:
 def import_distortion(name: str) -> ramu_ref.Distortion:
     """The user distortion "MODULE:ATTR" names: ATTR of the importable module MODULE, a
     ramu_ref.Distortion or a vectorized g (checked by ramu_ref.distortion, named "MODULE:ATTR").
-    Any process can resolve it, so sweeps, workers and resumes take it like a built-in."""
-    module_name, _, attr = name.partition(":")
+    "MODULE:ATTR:P1:P2..." calls ATTR(P1, P2, ...) (numbers) for the distortion or g: a family with
+    parameters. Any process can resolve it, so sweeps, workers and resumes take it like a built-in."""
+    module_name, _, rest = name.partition(":")
+    attr, *params = rest.split(":")
+    try:
+        args = [float(p) for p in params]
+    except ValueError:
+        raise ValueError(f"user:{name}: the parameters after {attr!r} must be numbers, got {params}") from None
     try:
         module = importlib.import_module(module_name)
     except ImportError as e:
@@ -192,6 +198,8 @@ def import_distortion(name: str) -> ramu_ref.Distortion:
     if not hasattr(module, attr):
         raise ValueError(f"user:{name}: the module {module_name!r} has no {attr!r}")
     found = getattr(module, attr)
+    if args:
+        found = found(*args)
     return found if isinstance(found, ramu_ref.Distortion) else ramu_ref.distortion(found, name)
 
 
@@ -355,9 +363,14 @@ class RunConfig:
         return None if which is None else getattr(envs.TASKS[self.task], which).as_randomization()
 
     def record(self) -> dict:
-        """config.json's content: the fields, plus the derived training randomization (null if none) and
-        the fingerprint of each user distortion the run uses (distortion_fingerprint)."""
-        return {**asdict(self), "randomization": self.randomization(), "user_distortions": self.user_distortions()}
+        """config.json's content: the fields (null for the settings the algorithm does not use:
+        takes_setting), plus the derived training randomization (null if none), the fingerprint of each
+        user distortion the run uses (distortion_fingerprint) and the values the run resolved
+        (``resolved``: the task's safety coefficient where the field is null)."""
+        fields_ = {k: (v if takes_setting(self.algo, k) else None) for k, v in asdict(self).items()}
+        resolved = {"safety_coeff": envs.TASKS[self.task].safety_coeff if self.safety_coeff is None else self.safety_coeff}
+        return {**fields_, "randomization": self.randomization(), "user_distortions": self.user_distortions(),
+                "resolved": resolved}  # fmt: skip
 
     def user_distortions(self) -> dict[str, str]:
         """{field: distortion_fingerprint} of the risk settings that name a user distortion the run uses."""
@@ -396,8 +409,10 @@ class RunConfig:
         data.setdefault("fidelity", "paper")
         data.setdefault("risk_weighting", "sorted")
         known = {f.name for f in fields(cls)}
+        # A setting the algorithm does not use is recorded as null: it stands at its default.
+        unused = {k for k in ALGORITHM_FIELDS if data.get(k, "") is None}
         try:
-            config = cls(**{k: v for k, v in data.items() if k in known})
+            config = cls(**{k: v for k, v in data.items() if k in known and k not in unused})
             check_field_types(config)
         except (TypeError, ValueError) as e:
             raise ValueError(f"{path}: {e}") from None

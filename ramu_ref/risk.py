@@ -89,6 +89,10 @@ def risk(
     Returns:
         rho_g(Z), shape of `values` without `axis`.
     """
+    if isinstance(probs, Distortion):  # risk(z, g): g taken for the probabilities
+        raise ValueError("risk(values, probs, distortion): the second argument is the outcomes' probabilities, "
+                         f"got the distortion {probs.label}; write risk(values, distortion=g) for equally likely "
+                         "outcomes, or risk(values, probs, g)")  # fmt: skip
     if not isinstance(distortion, Distortion):
         raise ValueError(f"distortion must be a Distortion (e.g. wang(0.75)), got {distortion!r}")
     z, p = _broadcast_last(values, probs, axis)

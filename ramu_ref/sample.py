@@ -37,7 +37,8 @@ def sample_risk(samples: Array, weights: Any, axis: int = -1) -> Array:
 
     Args:
         samples: (..., n, ...) numpy array or torch tensor (any array-API array).
-        weights: (n,) from `sample_weights`, numpy or already in the samples' namespace/device.
+        weights: (n,) from `sample_weights`, numpy or already in the samples' namespace/device; or
+            the Distortion itself (its weights for the n samples: convenient, but computed per call).
         axis: the sample axis.
     Returns:
         same namespace as `samples`, shape without `axis`.
@@ -67,6 +68,8 @@ def _checked(samples: Array, weights: Any, axis: int) -> tuple[Array, Any, int]:
     if not -ndim <= axis < ndim:
         raise ValueError(f"axis {axis} is out of range for samples of shape {tuple(samples.shape)}")
     n = samples.shape[axis]
+    if isinstance(weights, Distortion):  # a distortion stands for its weights at this n
+        weights = sample_weights(weights, n)
     if tuple(getattr(weights, "shape", np.shape(weights))) != (n,):
         raise ValueError(
             f"weights must have shape ({n},) to match samples along axis {axis}, "

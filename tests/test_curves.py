@@ -13,7 +13,7 @@ from test_deep_train import ContextualBandit
 from test_report import make_sweep
 
 from deep.cli import main
-from deep.figures.curves import TRAINING_PLOT, TrainingPlot, curve, read_training, trailing_mean
+from deep.figures.curves import TRAINING_PLOT, TrainingPlot, curve, read_training, runs_curves, trailing_mean
 from deep.figures.plots import group_sizes, mean_and_half_se, parameter_label, plot_evaluation, shading_note
 from deep.run.train import RunConfig, train
 from deep.studies.report import group_variants, load_results, report, training_curves
@@ -90,7 +90,7 @@ def test_training_plot_redraws_only_when_due(bandit_run, tmp_path):
 
 
 def write_run(run_dir, episodes):
-    run_dir.mkdir()
+    run_dir.mkdir(parents=True)
     (run_dir / "config.json").write_text(json.dumps({"task": "walker_walk", "algo": "ramu", "episode_steps": 500}))
     with open(run_dir / "episodes.csv", "w", newline="") as f:
         w = csv.writer(f)
@@ -215,3 +215,16 @@ def test_evaluation_figure_labels_budget_nominal_and_shading(tmp_path, monkeypat
     notes = [t.get_text() for t in fig.texts]
     assert notes == ["mean over episodes; shading: ±½ standard error over 4 episodes per point"]
     assert (tmp_path / "e.png").read_bytes()[:8] == PNG
+
+
+def test_a_stacked_runs_folder_is_plotted_as_its_seeds_and_the_report_says_what_it_is(tmp_path, capsys):
+    for seed in (0, 1):
+        write_run(tmp_path / "stack" / f"seed{seed}", [(10.0 * (seed + 1), 0.0)])
+    out = tmp_path / "stack.png"
+    assert main(["plot", str(tmp_path / "stack"), "--labels", "mine", "--out", str(out)]) == 0
+    data, _ = runs_curves([tmp_path / "stack"], ["mine"])
+    assert list(data) == ["mine seed 0", "mine seed 1"]
+    with pytest.raises(SystemExit):
+        main(["report", str(tmp_path / "stack")])
+    assert "is a stacked run (ramu train --seeds), not a sweep directory" in capsys.readouterr().err
+

@@ -6,6 +6,7 @@ import csv
 import json
 import re
 
+import numpy as np
 import pytest
 
 from deep.config import RunConfig
@@ -460,6 +461,30 @@ def test_figures_draw_a_thin_line_per_seed_under_the_mean_and_say_so():
     plt.close(fig)
     assert seeds_note({"t": {"RAMU": split}}).endswith("; thin lines: each seed")
     assert "thin lines" not in seeds_note({"t": {"Safe RL": single}})
+
+
+def test_a_mean_over_fewer_seeds_is_dotted_not_drawn_as_the_solid_curve():
+    """Seed 1 is shorter (no point at x = 3): the solid mean stops where the seed count drops, a dotted
+    line carries on, and the note says what dotted means."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from deep.studies.report import SEED_LINE, _draw, seeds_note
+
+    rows = [("t", x, 0, 10.0 * x, 0.0) for x in (1, 2, 3)] + [("t", x, 1, 20.0 * x, 0.0) for x in (1, 2)]
+    fig, (ax_reward, ax_cost) = plt.subplots(2, 1)
+    _draw(ax_reward, ax_cost, {"RAMU": rows})
+    means = [line for line in ax_reward.lines if line.get_linewidth() != SEED_LINE["linewidth"]]
+    dotted = [line for line in means if line.get_linestyle() == ":"]
+    solid = [line for line in means if line.get_linestyle() == "-"]
+    assert len(dotted) == len(solid) == 1
+    assert dotted[0].get_ydata().tolist() == [15.0, 30.0, 30.0]  # x = 3: seed 0 alone
+    assert solid[0].get_ydata().tolist()[:2] == [15.0, 30.0] and np.isnan(solid[0].get_ydata()[2])
+    plt.close(fig)
+    assert "dotted: points with fewer seeds" in seeds_note({"t": {"RAMU": rows}})
+    assert "dotted" not in seeds_note({"t": {"RAMU": rows[:2] + rows[3:]}})
 
 
 # --- evaluations under another protocol or of another policy -----------------------------------------

@@ -321,3 +321,14 @@ def test_unsorted_2023_torch_matches_numpy_under_vmap():
     expected = rr.sample_risk_unsorted_2023(z, w, axis=1)
     got = torch.func.vmap(lambda s: rr.sample_risk_unsorted_2023(s, torch.tensor(w), axis=0))(torch.tensor(z))
     np.testing.assert_allclose(got.numpy(), expected, rtol=1e-12)
+
+
+def test_the_api_traps_of_a_new_user_give_the_answer_or_say_the_fix():
+    """risk(z, g) puts g where the probabilities go: the error says so; sample_risk takes the Distortion
+    itself for its weights, and equals the weights' value and the Choquet integral of the n samples."""
+    z = np.array([3.0, -1.0, 2.0, 0.5, 7.0])
+    g = rr.wang(0.75)
+    with pytest.raises(ValueError, match=r"second argument is the outcomes' probabilities.*risk\(values, distortion=g\)"):
+        rr.risk(z, g)
+    assert rr.sample_risk(z, g) == pytest.approx(rr.sample_risk(z, rr.sample_weights(g, 5)), abs=1e-12)
+    assert rr.sample_risk(z, g) == pytest.approx(choquet(z, np.full(5, 0.2), g), abs=1e-9)

@@ -527,3 +527,30 @@ def test_a_user_distortion_changed_behind_its_name_is_refused_on_resume(tmp_path
     err = refused(["train", "--resume", str(run), "--steps", "250", "--no-progress"], capsys)
     assert "--risk-cost user:mine: its g is not the one this run trained with" in err
     assert files(run) == before
+
+
+def test_config_json_records_what_a_run_uses_and_resumes_from_it(finished_runs, tmp_path):
+    """A Safe RL run records null for RAMU's settings (it does not use them), the safety coefficient it
+    resolved (the paper's 0.3 for cartpole), and reads back to the same RunConfig."""
+    record = json.loads((finished_runs["safe"] / "config.json").read_text())
+    assert {k: record[k] for k in ("risk_reward", "risk_cost", "risk_weighting", "eps", "samples")} == dict.fromkeys(
+        ("risk_reward", "risk_cost", "risk_weighting", "eps", "samples"))  # fmt: skip
+    assert record["safety_coeff"] is None and record["resolved"] == {"safety_coeff": 0.3}
+    assert RunConfig.load(finished_runs["safe"]) == RunConfig(**{k: v for k, v in record.items() if k in {
+        "task", "algo", "steps", "seed", "hidden", "batch_size", "action_samples", "buffer_size", "initial_steps",
+        "block", "checkpoint_every", "episode_steps", "threads"}})  # fmt: skip
+    ramu = json.loads((finished_runs["ramu"] / "config.json").read_text())
+    assert ramu["risk_cost"] == "wang:0.75" and ramu["eps"] == 0.1 and ramu["samples"] == 5
+
+
+def test_an_environment_given_to_train_is_recorded(tmp_path):
+    from deep import envs
+    from deep.run.train import train
+
+    config = RunConfig(task="cartpole_swingup", algo="safe", steps=100, initial_steps=100, block=50, checkpoint_every=50,
+                       buffer_size=100, episode_steps=50, hidden=8, batch_size=8, action_samples=2, threads=1)  # fmt: skip
+    env = envs.make("cartpole_swingup", safety_coeff=0.2, perturbation={"pole_length": 1.2})
+    train(config, tmp_path / "run", env=env, progress=False)
+    given = json.loads((tmp_path / "run" / "config.json").read_text())["given_env"]
+    assert given["perturbation"] == {"pole_length": 1.2} and given["safety_coeff"] == 0.2
+    assert given["type"].endswith("SafeControlEnv")

@@ -7,6 +7,7 @@ import itertools
 import math
 from importlib import resources
 
+import numpy as np
 import pytest
 
 from deep import envs
@@ -205,3 +206,14 @@ def test_an_axis_applies_to_the_algorithms_that_use_it_and_every_run_is_checked_
         parse_study({**GOOD, "tasks": ["cartpole_swingup"], "algos": ["safe", "ramu"], "axes": {"risk_cost": ["cvar:2"]}})
     with pytest.raises(ValueError, match=r"cannot import the module 'not_a_module'"):
         parse_study({**GOOD, "algos": ["ramu"], "axes": {"risk_cost": ["user:not_a_module:g"]}})
+
+
+def test_a_user_distortion_with_parameters_is_the_family_member_they_name():
+    from deep.config import resolve_distortion
+
+    fixed, family = resolve_distortion("user:user_distortions:exp2"), resolve_distortion("user:user_distortions:exponential:2")
+    u = np.linspace(0, 1, 101)
+    assert np.allclose(family.g(u), fixed.g(u), atol=1e-15) and family.is_concave
+    assert not np.allclose(resolve_distortion("user:user_distortions:exponential:5").g(u), fixed.g(u))
+    with pytest.raises(ValueError, match="must be numbers"):
+        resolve_distortion("user:user_distortions:exponential:two")

@@ -127,16 +127,31 @@ class TrainingPlot:
         return True
 
 
+def stack_members(folder: Path) -> list[Path]:
+    """The member runs of a stacked run's folder (``ramu train --seeds``: FOLDER/seed<S>/, each a run
+    directory), in seed order; [] for anything else."""
+    folder = Path(folder)
+    if (folder / "config.json").exists():
+        return []
+    members = [d for d in folder.glob("seed*") if d.name[4:].isdigit() and (d / "config.json").exists()]
+    return sorted(members, key=lambda d: int(d.name[4:]))
+
+
 def runs_curves(run_dirs: Sequence[Path], labels: Sequence[str] | None = None) -> tuple[dict, list[float]]:
     """``ramu plot``'s data: each run's learning curve by its label (default: its path), and the
-    budget line of each run's episode length."""
+    budget line of each run's episode length. A stacked run's folder stands for its members, each
+    labelled "LABEL seed S"."""
     if labels is not None and len(labels) != len(run_dirs):
         raise ValueError(f"--labels: give one label per run ({len(run_dirs)}), got {len(labels)}")
     labels = list(labels) if labels is not None else [str(d) for d in run_dirs]
     if len(set(labels)) != len(labels):
         raise ValueError(f"--labels must be distinct, got {labels}")
-    curves, budgets = {}, []
+    expanded = []
     for label, run_dir in zip(labels, map(Path, run_dirs)):
+        members = stack_members(run_dir)
+        expanded += [(f"{label} {m.name[:4]} {m.name[4:]}", m) for m in members] if members else [(label, run_dir)]
+    curves, budgets = {}, []
+    for label, run_dir in expanded:
         config = RunConfig.load(run_dir)
         episodes = read_training(run_dir) if (run_dir / "episodes.csv").exists() else []
         if not episodes:

@@ -100,15 +100,15 @@ def run_episode(env, actor: Actor, seed: int, max_steps: int, deterministic: boo
     return reward_total, cost_total, length
 
 
-def evaluate(run_dir: Path, settings: EvalSettings, out_dir: Path | None = None, progress: bool = True,
+def evaluate(run_dir: Path, settings: EvalSettings, out: Path | None = None, progress: bool = True,
              force: bool = False) -> Path:  # fmt: skip
     """Evaluate the run's policy over the test grid; returns the CSV path (figure beside it). Holds the
-    write lock of the run directory that ``out_dir`` lies in (or of ``out_dir`` outside every run)
-    meanwhile. An existing evaluation in ``out_dir`` is refused, unless ``force``: then it is kept
+    write lock of the run directory that ``out`` (the folder, as ``--out``; default RUN_DIR/eval) lies in
+    (or of ``out`` outside every run) meanwhile. An existing evaluation in ``out`` is refused, unless ``force``: then it is kept
     beside the new one (evaluation.*.previous-UTC)."""
     settings.validate()
     run_dir = Path(run_dir)
-    out_dir = Path(out_dir) if out_dir is not None else run_dir / "eval"
+    out_dir = Path(out) if out is not None else run_dir / "eval"
     if not (run_dir / "config.json").exists():
         raise ValueError(f"{run_dir} is not a run directory (no config.json)")
     with rundir.exclusive([rundir.writer_directory(run_dir, out_dir)], "ramu evaluate"):

@@ -340,9 +340,23 @@ def check_checkpoint(config: RunConfig, run_dir: Path, state: dict) -> None:
                              "checkpoint is of another history of this run; nothing was changed")  # fmt: skip
 
 
-def config_record(config: RunConfig, run_dir: Path, seeds: Sequence[int], resumed_from: int | None) -> dict:
+def given_env_record(env) -> dict | None:
+    """What config.json can say of an environment given to train() instead of the task's own: its type,
+    and for the project's envs the fixed perturbation and safety coefficient (None when none was given)."""
+    if env is None:
+        return None
+    record = {"type": f"{type(env).__module__}.{type(env).__name__}"}
+    inner = getattr(env, "unwrapped", env)
+    if isinstance(inner, envs.SafeControlEnv):
+        record.update(task=inner.task_spec.name, safety_coeff=inner.safety_coeff, perturbation=dict(inner._fixed or {}))
+    return record
+
+
+def config_record(config: RunConfig, run_dir: Path, seeds: Sequence[int], resumed_from: int | None,
+                  env=None) -> dict:  # fmt: skip
     """config.json: the RunConfig, the stack, the machine, the code's commit and, for every resume, when,
-    from which step, to which length, by which commit."""
+    from which step, to which length, by which commit; an environment given instead of the task's
+    (given_env_record)."""
     previous = json.loads((Path(run_dir) / "config.json").read_text()) if resumed_from is not None else {}
     machine = {**hardware.describe(config.device), "torch_threads": torch.get_num_threads()}
     history = list(previous.get("resume_history", []))
@@ -351,7 +365,8 @@ def config_record(config: RunConfig, run_dir: Path, seeds: Sequence[int], resume
                         "previous_steps": previous.get("steps"), "steps": config.steps, "commit": rundir.source_commit(),
                         "hardware": machine})  # fmt: skip
     return {**config.record(), "stacked_seeds": list(seeds), "commit": previous.get("commit", rundir.source_commit()),
-            "hardware": previous.get("hardware", machine), "resume_history": history}  # fmt: skip
+            "hardware": previous.get("hardware", machine), "resume_history": history,
+            "given_env": given_env_record(env) or previous.get("given_env")}  # fmt: skip
 
 
 def train(
@@ -417,10 +432,11 @@ def _train(configs: list[RunConfig], run_dirs: list[Path], states: list[dict] | 
         for path in (p for paths in logs for p in paths.values()):
             path.unlink(missing_ok=True)
     seeds = [c.seed for c in configs]
-    for c, d in zip(configs, run_dirs):
+    given = env if isinstance(env, (list, tuple)) else [env] * len(configs)
+    for c, d, e in zip(configs, run_dirs, given):
         (d / ERROR_FILE).unlink(missing_ok=True)
         resumed_from = int(states[0]["collector"]["step"]) if resume else None
-        atomic_text(json.dumps(config_record(c, d, seeds, resumed_from), indent=2) + "\n", d / "config.json")
+        atomic_text(json.dumps(config_record(c, d, seeds, resumed_from, e), indent=2) + "\n", d / "config.json")
     fields_ = (*BLOCK_FIELDS[:-1], *run.extension.block_fields, BLOCK_FIELDS[-1])
     episode_logs = [CsvLog(paths["episodes"], EPISODE_FIELDS) for paths in logs]
     block_logs = [CsvLog(paths["blocks"], fields_) for paths in logs]

@@ -58,7 +58,7 @@ import numpy as np
 
 from deep import envs
 from deep.config import ALGORITHMS, EvalSettings, RunConfig, discounted_budget
-from deep.figures.curves import budget_for, read_training
+from deep.figures.curves import budget_for, read_training, stack_members
 from deep.figures.plots import (
     COST_LABEL,
     REWARD_LABEL,
@@ -621,9 +621,20 @@ def _draw(ax_reward, ax_cost, variants: Mapping[str, Sequence[tuple]]) -> None:
                 for x, y in seeds.values():
                     ax.plot(x, y, color=colors[label], **SEED_LINE)
             x, mean, half_se = mean_and_half_se(rows, column)
-            ax.plot(x, mean, marker="o", markersize=2.5, linewidth=1.2, color=colors[label],
-                    label=label if column == 3 else None)  # fmt: skip
+            counts = point_counts(rows, x)
+            if (counts < counts.max()).any():  # a mean over fewer seeds would jump: dotted, not solid
+                ax.plot(x, mean, linestyle=":", linewidth=1.2, color=colors[label])
+            ax.plot(x, np.where(counts == counts.max(), mean, np.nan), marker="o", markersize=2.5, linewidth=1.2,
+                    color=colors[label], label=label if column == 3 else None)  # fmt: skip
             ax.fill_between(x, mean - half_se, mean + half_se, color=colors[label], alpha=0.2)
+
+
+def point_counts(rows: Sequence[tuple], x: np.ndarray) -> np.ndarray:
+    """How many seed rows (column 1 the x value) stand behind each point of ``x``."""
+    counts: dict[float, int] = defaultdict(int)
+    for row in rows:
+        counts[float(row[1])] += 1
+    return np.array([counts[float(v)] for v in x])
 
 
 def seeds_note(curves: Mapping[str, Mapping[str, Sequence[tuple]]]) -> str:
@@ -632,7 +643,10 @@ def seeds_note(curves: Mapping[str, Mapping[str, Sequence[tuple]]]) -> str:
     note = shading_note("seeds", [n for per_label in curves.values() for rows in per_label.values()
                                   for n in group_sizes(rows)])  # fmt: skip
     several = any(len({row[2] for row in rows}) > 1 for per_label in curves.values() for rows in per_label.values())
-    return note + ("; thin lines: each seed" if several else "")
+    fewer = any((c < c.max()).any() for per_label in curves.values() for rows in per_label.values()
+                if len(c := point_counts(rows, np.array(sorted({float(r[1]) for r in rows})))))  # fmt: skip
+    return (note + ("; thin lines: each seed" if several else "")
+            + ("; dotted: points with fewer seeds than the curve's others (shorter runs)" if fewer else ""))  # fmt: skip
 
 
 def _save(fig, path: Path, suptitle: str, note: str) -> None:
@@ -993,6 +1007,11 @@ def report(sweep_dirs: Sequence[Path], out: Path | None = None, with_runs: bool 
     out = Path(out) if out is not None else sweep_dirs[0] / "report"
     results = load_results(sweep_dirs)
     if not results:
+        stacked = [d for d in sweep_dirs if stack_members(d)]
+        if stacked:
+            raise ValueError(f"{stacked[0]} is a stacked run (ramu train --seeds), not a sweep directory: "
+                             f"ramu plot {stacked[0]} draws its seeds' learning curves, ramu evaluate "
+                             f"{stack_members(stacked[0])[0]} evaluates one seed")  # fmt: skip
         raise ValueError(f"no finished run under {', '.join(map(str, sweep_dirs))} (runs/*/{DONE_FILE})")
     missing = missing_runs(sweep_dirs)
     aside = check_report_out(out, sweep_dirs, with_runs, force)
