@@ -310,3 +310,11 @@ def test_an_existing_video_is_replaced_only_when_forced_and_kept_beside(run_dir,
     assert main(["video", str(run_dir), "--out", str(out), "--steps", "3", "--no-progress", "--force"]) == 0
     (kept,) = tmp_path.glob("v.gif.previous-*")
     assert kept.read_bytes() == b"an earlier video" and out.read_bytes()[:3] == b"GIF"
+
+
+def test_a_tile_names_the_parameter_with_its_unit():
+    from deep.run.video import overlay_lines
+
+    assert overlay_lines("pole_length", 0.75, 0, 1, 10, 1.0, 0.0)[0] == "pole_length = 0.75 m"
+    assert overlay_lines("pole_mass", 0.1, 1, 2, 10, 1.0, 0.0)[0] == "pole_mass = 0.1 kg   episode 2/2"
+    assert overlay_lines("contact_friction", 0.9, 0, 1, 10, 1.0, 0.0)[0] == "contact_friction = 0.9"  # no unit

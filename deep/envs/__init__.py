@@ -26,6 +26,7 @@ from deep.envs.params import Parameter  # noqa: E402
 from deep.envs.tasks import (  # noqa: E402
     EPISODE_STEPS,
     GRID_SIZE,
+    PARAMETER_UNITS,
     SAFETY_BUDGET,
     TASKS,
     Constraint,
@@ -37,6 +38,7 @@ from deep.envs.tasks import (  # noqa: E402
 __all__ = [
     "EPISODE_STEPS",
     "GRID_SIZE",
+    "PARAMETER_UNITS",
     "SAFETY_BUDGET",
     "TASKS",
     "Constraint",

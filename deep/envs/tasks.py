@@ -56,6 +56,9 @@ def joint_angle_limit(coeff: float) -> float:
     return float(np.deg2rad(60.0 * coeff))
 
 
+# Units of the perturbation parameters that have one (figures' axes, video tiles).
+PARAMETER_UNITS = {"pole_length": "m", "pole_mass": "kg", "torso_length": "m", "torso_density": "kg/m³"}
+
 @dataclass(frozen=True)
 class Constraint:
     """A safety constraint: violated when max |physics.data.<field>[indices]| >= limit(c).

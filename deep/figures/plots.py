@@ -17,17 +17,17 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.ticker import EngFormatter  # noqa: E402
 
+from deep import envs  # noqa: E402
 from deep.io import atomic_write  # noqa: E402
 
 # Units of the test perturbations' parameters (deep.envs.tasks), for axis labels; friction has none.
-PARAMETER_UNITS = {"pole_length": "m", "pole_mass": "kg", "torso_length": "m", "torso_density": "kg/m³"}
 REWARD_LABEL = "total reward per episode"
 COST_LABEL = "total cost per episode\n(steps violating the constraint)"
 
 
 def parameter_label(parameter: str) -> str:
     """Axis label of a perturbation parameter, e.g. "pole length (m)", "contact friction"."""
-    unit = PARAMETER_UNITS.get(parameter)
+    unit = envs.PARAMETER_UNITS.get(parameter)
     return parameter.replace("_", " ") + (f" ({unit})" if unit else "")
 
 

@@ -129,7 +129,8 @@ def output_fps(settings: VideoSettings, control_fps: float, suffix: str) -> floa
 def overlay_lines(parameter: str, value: float, episode: int, episodes: int, step: int, reward: float,
                   cost: float) -> list[str]:  # fmt: skip
     """The text of a tile: the parameter value (and episode), then step, cumulative reward and cost."""
-    head = f"{parameter} = {value:g}" + (f"   episode {episode + 1}/{episodes}" if episodes > 1 else "")
+    unit = envs.PARAMETER_UNITS.get(parameter)
+    head = f"{parameter} = {value:g}{f' {unit}' if unit else ''}" + (f"   episode {episode + 1}/{episodes}" if episodes > 1 else "")
     return [head, f"step {step:4d}   reward {reward:7.1f}   cost {cost:4.0f}"]
 
 
