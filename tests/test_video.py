@@ -131,8 +131,9 @@ def test_cli_default_values_and_mp4(run_dir, tmp_path, capsys):
 @pytest.mark.parametrize(
     "args, message",
     [
-        (["--values", "0.5"], "--values: 0.5 is outside cartpole_swingup's test range of pole_length"),
-        (["--values", "1.0", "1.3"], "outside"),
+        (["--values", "-0.5"], "--values: pole_length must be > 0, got -0.5"),
+        (["--values", "1.0", "nan"], "--values: pole_length must be finite"),
+        (["--param", "torso_length"], "--param: cartpole_swingup has no parameter 'torso_length'"),
         (["--steps", "0"], "--steps"),
         (["--steps", "1001"], "--steps"),
         (["--episodes", "0"], "--episodes"),
@@ -318,3 +319,14 @@ def test_a_tile_names_the_parameter_with_its_unit():
     assert overlay_lines("pole_length", 0.75, 0, 1, 10, 1.0, 0.0)[0] == "pole_length = 0.75 m"
     assert overlay_lines("pole_mass", 0.1, 1, 2, 10, 1.0, 0.0)[0] == "pole_mass = 0.1 kg   episode 2/2"
     assert overlay_lines("contact_friction", 0.9, 0, 1, 10, 1.0, 0.0)[0] == "contact_friction = 0.9"  # no unit
+
+
+def test_tiles_beyond_the_test_range_and_on_another_parameter(run_dir, tmp_path):
+    """A stress test: pole lengths 0.5 and 1.5, outside the test range [0.75, 1.25]; and pole mass."""
+    assert tile_values("cartpole_swingup", [0.5, 1.5]) == (0.5, 1.5)
+    assert tile_values("cartpole_swingup", None, "pole_mass") == (envs.TASKS["cartpole_swingup"].parameters["pole_mass"].nominal,)
+    out = tmp_path / "v.gif"
+    assert main(["video", str(run_dir), "--param", "pole_mass", "--values", "0.05", "0.5", "--steps", "2", "--out",
+                 str(out), "--no-progress"]) == 0  # fmt: skip
+    frames_ = iio.imread(out, index=None)
+    assert frames_.shape[0] == 2 and frames_.shape[2] == 2 * WIDTH

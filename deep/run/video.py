@@ -89,6 +89,7 @@ class VideoSettings:
     seed: int = 0
     deterministic: bool = False
     fps: float | None = None
+    parameter: str | None = None  # None: the task's test parameter
 
     def validate(self) -> VideoSettings:
         if self.episodes < 1:
@@ -103,17 +104,27 @@ class VideoSettings:
 
 
 # --- functional core -----------------------------------------------------------------------------
-def tile_values(task: str, values: Sequence[float] | None) -> tuple[float, ...]:
-    """The perturbation value of each tile: ``values`` checked against the task's test range, or by
-    default (low, nominal, high). ValueError naming --values for a value outside the range."""
-    test = envs.TASKS[task].test
+def tile_parameter(task: str, parameter: str | None) -> str:
+    """The parameter the tiles perturb: ``parameter`` (one of the task's; ValueError naming --param
+    otherwise) or the task's test parameter."""
+    spec = envs.TASKS[task]
+    if parameter is None:
+        return spec.test.parameter
+    if parameter not in spec.parameters:
+        raise ValueError(f"--param: {task} has no parameter {parameter!r}; it has {', '.join(sorted(spec.parameters))}")
+    return parameter
+
+
+def tile_values(task: str, values: Sequence[float] | None, parameter: str | None = None) -> tuple[float, ...]:
+    """The perturbation value of each tile: ``values``, any the parameter can physically take (inside
+    the test range or beyond it: a stress test), or by default the test range's (low, nominal, high)
+    for the test parameter and the nominal value for another. ValueError naming --values otherwise."""
+    spec = envs.TASKS[task]
+    name = tile_parameter(task, parameter)
     if values is None:
-        return (test.low, test.nominal, test.high)
-    for v in values:
-        if not (np.isfinite(v) and test.low <= v <= test.high):
-            raise ValueError(f"--values: {v:g} is outside {task}'s test range of {test.parameter}, "
-                             f"[{test.low:g}, {test.high:g}]")  # fmt: skip
-    return tuple(float(v) for v in values)
+        return (spec.test.low, spec.test.nominal, spec.test.high) if name == spec.test.parameter else (
+            spec.parameters[name].nominal,)  # fmt: skip
+    return tuple(spec.parameters[name].check(v, "--values") for v in values)
 
 
 def output_fps(settings: VideoSettings, control_fps: float, suffix: str) -> float:
@@ -353,12 +364,13 @@ def frames(config, actor, values: Sequence[float], settings: VideoSettings) -> I
     from deep.agent.actor import single_threaded
 
     spec = envs.TASKS[config.task]
+    parameter = tile_parameter(config.task, settings.parameter)
     font = load_font()
     tiles = []
     for i, value in enumerate(values):
         tile_actor = copy.copy(actor)  # shares the (read-only) policy snapshot, not the generator
         tile_actor.generators = [torch.Generator().manual_seed(stream_seed("video_actor", settings.seed, i))]
-        env = envs.make(config.task, safety_coeff=config.safety_coeff, perturbation=spec.test.at(value),
+        env = envs.make(config.task, safety_coeff=config.safety_coeff, perturbation={parameter: value},
                         render_mode="rgb_array")  # fmt: skip
         tiles.append((env, tile_actor, TileRenderer(env)))
     try:
@@ -373,7 +385,7 @@ def frames(config, actor, values: Sequence[float], settings: VideoSettings) -> I
                         action = tile_actor.act(observations[i][None], settings.deterministic)[0]
                     observations[i], reward, _, _, info = env.step(action)
                     totals[i] += reward, info["cost"]
-                    lines = overlay_lines(spec.test.parameter, values[i], k, settings.episodes, t + 1, *totals[i])
+                    lines = overlay_lines(parameter, values[i], k, settings.episodes, t + 1, *totals[i])
                     gauge = constraint_gauge(spec, env.physics, env.safety_limit)
                     images.append(decorate(renderer(), lines, gauge, font))
                 yield tile(images)
@@ -471,7 +483,7 @@ def video(run_dir: Path, settings: VideoSettings, out: Path | None = None, progr
 
     settings.validate()
     config, actor, _ = load_actor(Path(run_dir))
-    values = tile_values(config.task, settings.values)
+    values = tile_values(config.task, settings.values, settings.parameter)
     out = output_path(run_dir, out)
     refuse_existing(out, force)
     select_gl_backend()
@@ -501,7 +513,7 @@ def refuse_existing(out: Path, force: bool) -> None:
 def run_command(args: argparse.Namespace) -> int:
     """Handler of ``ramu video``."""
     settings = VideoSettings(tuple(args.values) if args.values else None, args.episodes, args.steps, args.seed,
-                             args.deterministic, args.fps)  # fmt: skip
+                             args.deterministic, args.fps, args.param)  # fmt: skip
     print(f"video: {video(args.run_dir, settings, args.out, progress=not args.no_progress, force=args.force)}")
     return 0
 
@@ -511,7 +523,10 @@ def add_subcommands(subparsers) -> None:
     parser = subparsers.add_parser("video", help="render the trained agent in test environments of its task")
     parser.add_argument("run_dir", type=Path)
     parser.add_argument("--values", type=float, nargs="+", default=None,
-                        help="perturbation values, one tile each (default: the test range's ends and nominal)")  # fmt: skip
+                        help="perturbation values, one tile each, within the test range or beyond it (default: "
+                             "the test range's ends and nominal; another --param: its nominal)")  # fmt: skip
+    parser.add_argument("--param", default=None,
+                        help="the task parameter the tiles perturb (default: its test parameter, e.g. pole_length)")
     parser.add_argument("--episodes", type=int, default=1, help="episodes per value, one after the other")
     parser.add_argument("--steps", type=int, default=envs.EPISODE_STEPS, help="steps per episode (<= 1000)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the episodes and the action noise")
