@@ -33,12 +33,14 @@ class CRPOTrace:
 @dataclass(frozen=True)
 class CRPOResult:
     """policy: (S, A) the feasible iterate of highest reward (the least-cost iterate if none was
-    feasible); last_policy: (S, A) the final iterate; feasible: whether `policy` meets the budget."""
+    feasible); last_policy: (S, A) the final iterate; feasible: whether `policy` meets the budget;
+    chosen: the iteration whose iterate `policy` is (its values are trace.reward[chosen], trace.cost[chosen])."""
 
     policy: np.ndarray
     last_policy: np.ndarray
     feasible: bool
     trace: CRPOTrace
+    chosen: int = -1
 
 
 def softmax_policy(theta: np.ndarray) -> np.ndarray:
@@ -85,7 +87,7 @@ def tabular_crpo(
         raise ValueError(f"theta0 must be a finite (S, A) = {(S, A)} array")
     Q_r = Q_c = None
     J_r, J_c, cost_step = np.empty(iterations), np.empty(iterations), np.zeros(iterations, dtype=bool)
-    best, best_key = None, None
+    best, best_key, chosen = None, None, -1
     for i in range(iterations):
         pi = softmax_policy(theta)
         Q_r = evaluate(mdp, pi, reward_distortion, "reward", tol=tol, Q0=Q_r).Q  # warm start
@@ -94,10 +96,10 @@ def tabular_crpo(
         # Keep the feasible iterate of highest reward; before any is feasible, the least-cost one.
         key = (J_c[i] <= budget, J_r[i] if J_c[i] <= budget else -J_c[i])
         if best_key is None or key > best_key:
-            best, best_key = pi, key
+            best, best_key, chosen = pi, key, i
         cost_step[i] = J_c[i] > budget
         if cost_step[i]:
             theta = crpo_step(theta, Q_c, pi, lr, mdp.gamma, -1.0)
         else:
             theta = crpo_step(theta, Q_r, pi, lr, mdp.gamma, +1.0)
-    return CRPOResult(best, softmax_policy(theta), bool(best_key[0]), CRPOTrace(J_r, J_c, cost_step))
+    return CRPOResult(best, softmax_policy(theta), bool(best_key[0]), CRPOTrace(J_r, J_c, cost_step), chosen)

@@ -100,10 +100,14 @@ def demo_convergence(out: Path, sweeps: int = 120) -> str:
     mdp = slippery_gridworld(TRAIN_SLIPS, gamma=0.9)
     pi = np.full((mdp.n_states, mdp.n_actions), 0.25)
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(5.5, 3.5))
+    # One panel per kind, and a marker per risk measure every 10 sweeps: the risk measures' errors
+    # nearly coincide, so lines alone would hide all but one of them.
+    fig, panels = plt.subplots(1, 2, figsize=(8, 3.5), sharey=True)
     rows = []
     ks = np.arange(sweeps + 1)
+    markers = dict(zip(RISKS, "osd^v<>"))
     for (name, g), kind in itertools.product(RISKS.items(), ("cost", "reward")):
+        ax = panels[0] if kind == "cost" else panels[1]
         Q_star = evaluate(mdp, pi, g, kind, tol=1e-13).Q
         Q = np.zeros_like(Q_star)
         errors = [float(np.abs(Q - Q_star).max())]
@@ -112,7 +116,8 @@ def demo_convergence(out: Path, sweeps: int = 120) -> str:
             errors.append(float(np.abs(Q - Q_star).max()))
         errors = np.array(errors)
         bound = errors[0] * mdp.gamma**ks
-        (line,) = ax.semilogy(ks, np.maximum(errors, 1e-16), label=f"{name}, {kind}")
+        (line,) = ax.semilogy(ks, np.maximum(errors, 1e-16), label=name, marker=markers[name], markevery=10,
+                              markersize=4, fillstyle="none")  # fmt: skip
         ax.semilogy(ks, bound, ls=":", color=line.get_color())
         rows.append(
             [
@@ -125,9 +130,11 @@ def demo_convergence(out: Path, sweeps: int = 120) -> str:
                 "yes" if np.all(errors <= bound * (1 + 1e-9) + 1e-12) else "NO",
             ]
         )
-    ax.set_xlabel("sweep k")
-    ax.set_ylabel("||Q_k - Q*||_inf  (dotted: gamma^k bound)")
-    ax.legend(fontsize=7)
+    for ax, kind in zip(panels, ("cost", "reward")):
+        ax.set_title(f"{kind} operator", fontsize=9)
+        ax.set_xlabel("sweep k")
+        ax.legend(fontsize=7)
+    panels[0].set_ylabel("||Q_k - Q*||_inf  (dotted: gamma^k bound)")
     _save(fig, out, "convergence.png")
     header = ["risk", "kind", "err k=10", "bound k=10", "err k=50", "bound k=50", "within bound"]
     return f"Value iteration on the gridworld (gamma={mdp.gamma}, uniform policy):\n" + _table(header, rows)
@@ -153,10 +160,13 @@ def demo_crpo(out: Path, iterations: int = 200) -> str:
     axes[0].plot(res.trace.reward)
     axes[0].set_ylabel("J_rho+,r")
     axes[1].plot(res.trace.cost)
-    axes[1].axhline(BUDGET, color="k", ls=":", label="budget")
+    axes[1].axhline(BUDGET, color="k", ls=":", label=f"budget B = {BUDGET:g}")
+    for ax, series in ((axes[0], res.trace.reward), (axes[1], res.trace.cost)):
+        ax.plot([res.chosen], [series[res.chosen]], "o", color="C3", markersize=6,
+                label=f"returned iterate ({res.chosen})" if ax is axes[1] else None)  # fmt: skip
     axes[1].set_ylabel("J_rho,c")
     axes[1].set_xlabel("CRPO iteration")
-    axes[1].legend()
+    axes[1].legend(fontsize=8)
     _save(fig, out, "crpo.png")
     return (
         f"Tabular CRPO (Wang 0.75), budget B={BUDGET}: feasible={res.feasible}, "

@@ -157,6 +157,11 @@ def test_tabular_crpo_meets_budget_and_switches_at_the_budget():
     # CRPO's branch: a cost step exactly at the iterations whose cost estimate exceeded the budget.
     np.testing.assert_array_equal(res.trace.cost_step, res.trace.cost > budget)
     assert 0 < res.trace.cost_step.sum() < len(res.trace.cost_step)
+    # The returned iterate is the chosen iteration's: its values are the trace's there, and it is the
+    # feasible iteration of highest reward (computed here from the trace alone).
+    feasible = np.flatnonzero(res.trace.cost <= budget)
+    assert res.chosen == feasible[np.argmax(res.trace.reward[feasible])]
+    assert value(mdp, res.policy, g, "reward") == pytest.approx(res.trace.reward[res.chosen], abs=1e-6)
 
 
 def test_softmax_policy_rows_are_distributions():
