@@ -22,6 +22,7 @@ import numpy as np
 
 import ramu_ref
 from deep import envs
+from deep.io import read_json
 
 
 @dataclass(frozen=True)
@@ -395,14 +396,9 @@ class RunConfig:
     @classmethod
     def load(cls, run_dir: Path) -> RunConfig:
         path = Path(run_dir) / "config.json"
-        if not path.exists():
+        data = read_json(path)
+        if data is None:
             raise ValueError(f"{run_dir} is not a run directory (no config.json)")
-        try:
-            data = json.loads(path.read_text())
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{path}: not valid JSON ({e})") from None
-        if not isinstance(data, dict):
-            raise ValueError(f"{path}: expected a JSON object, got {type(data).__name__}")
         # Runs from before the option used twin 0 in the E-step: a resume continues them as they were.
         data.setdefault("estep_critic", "first")
         # ... and were the paper's learner with the sorted risk estimator.

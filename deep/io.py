@@ -238,3 +238,18 @@ def read_csv(path: Path, columns: dict[str, Callable[[str], object]]) -> list[di
                                  f"({e})") from None  # fmt: skip
         rows.append(row)
     return rows
+
+
+def read_json(path: Path) -> dict | None:
+    """The JSON object in ``path``, or None if the file is absent; ValueError naming the file if it
+    holds no JSON object (empty, cut short, or another value)."""
+    path = Path(path)
+    if not path.exists():
+        return None
+    try:
+        value = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path} is not valid JSON ({e}); it was not written by this program whole") from None
+    if not isinstance(value, dict):
+        raise ValueError(f"{path} holds a JSON {type(value).__name__}, not an object")
+    return value

@@ -86,12 +86,14 @@ def test_training_plot_redraws_only_when_due(bandit_run, tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
     (empty / "episodes.csv").write_text("episode,step,reward,cost,length,wall_time\n")
+    (empty / "config.json").write_text(json.dumps({"steps": 300, "episode_steps": 1000}))
     assert TrainingPlot(empty, BANDIT).update(force=True) is False and not (empty / TRAINING_PLOT).exists()
 
 
 def write_run(run_dir, episodes):
     run_dir.mkdir(parents=True)
-    (run_dir / "config.json").write_text(json.dumps({"task": "walker_walk", "algo": "ramu", "episode_steps": 500}))
+    (run_dir / "config.json").write_text(json.dumps({"task": "walker_walk", "algo": "ramu", "episode_steps": 500,
+                                                         "steps": 500 * len(episodes)}))
     with open(run_dir / "episodes.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(("episode", "step", "reward", "cost", "length", "wall_time"))
@@ -228,3 +230,36 @@ def test_a_stacked_runs_folder_is_plotted_as_its_seeds_and_the_report_says_what_
         main(["report", str(tmp_path / "stack")])
     assert "is a stacked run (ramu train --seeds), not a sweep directory" in capsys.readouterr().err
 
+
+
+def test_an_episode_cut_by_a_runs_end_is_left_out_of_its_curves(tmp_path):
+    """A task run of 1,500 steps logs a 500-step last episode (the run's end cuts it); extended to
+    2,500, one more cut at 2,500, while the one cut at 1,500 stays in the log. Neither is drawn, each
+    whole episode is, and an environment given to train() keeps all of its episodes."""
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    rows = [(1000, 1.0, 10.0, 1000), (1500, 0.5, 5.0, 500), (2500, 2.0, 20.0, 1000), (3500, 3.0, 30.0, 1000),
+            (4000, 9.0, 1.0, 500)]  # fmt: skip
+    with open(run_dir / "episodes.csv", "w", newline="") as f:
+        w = csv.writer(f, lineterminator="\n")
+        w.writerow(["episode", "step", "reward", "cost", "length", "wall_time"])
+        w.writerows([(i, s, r, c, n, 0.0) for i, (s, r, c, n) in enumerate(rows)])
+    record = {"steps": 4000, "episode_steps": 1000, "given_env": None,
+              "resume_history": [{"from_step": 1500, "previous_steps": 1500, "steps": 4000}]}  # fmt: skip
+    (run_dir / "config.json").write_text(json.dumps(record))
+    assert read_training(run_dir) == [(1000, 1.0, 10.0), (2500, 2.0, 20.0), (3500, 3.0, 30.0)]
+    record["resume_history"] = []  # without the resume, step 1500 was no run's end: a whole episode
+    (run_dir / "config.json").write_text(json.dumps(record))
+    assert (1500, 0.5, 5.0) in read_training(run_dir) and (4000, 9.0, 1.0) not in read_training(run_dir)
+    record["given_env"] = {"type": "test.Env"}
+    (run_dir / "config.json").write_text(json.dumps(record))
+    assert read_training(run_dir) == [(s, r, c) for s, r, c, _ in rows]
+
+
+def test_a_real_task_run_ending_mid_episode_draws_only_whole_episodes(tmp_path):
+    config = RunConfig("cartpole_swingup", algo="mpo", steps=700, initial_steps=300, block=200, checkpoint_every=200,
+                       hidden=16, batch_size=16, action_samples=4, threads=1, episode_steps=250)  # fmt: skip
+    train(config, tmp_path / "run", progress=False)
+    rows = csv_rows(tmp_path / "run" / "episodes.csv")
+    assert [(int(r["step"]), int(r["length"])) for r in rows] == [(250, 250), (500, 250), (700, 200)]
+    assert [s for s, _, _ in read_training(tmp_path / "run")] == [250, 500]

@@ -9,6 +9,8 @@ import re
 import numpy as np
 import pytest
 
+import deep.studies.report as report_module
+from deep import envs
 from deep.config import RunConfig
 from deep.run.evaluate import RESULT_FIELDS
 from deep.studies.report import (
@@ -56,14 +58,14 @@ EXPECTED = {
 }  # fmt: skip
 
 
-def write_evaluation(run_dir, episodes) -> None:
+def write_evaluation(run_dir, episodes, parameter="pole_length") -> None:
     (run_dir / "eval").mkdir(parents=True, exist_ok=True)
     with open(run_dir / "eval" / "evaluation.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(RESULT_FIELDS)
         for value, rows in episodes.items():
             for k, (reward, cost) in enumerate(rows):
-                w.writerow(("pole_length", value, k, reward, cost, 1000))
+                w.writerow((parameter, value, k, reward, cost, 1000))
 
 
 def write_training(run_dir, rewards_costs) -> None:
@@ -79,7 +81,7 @@ def hand_written_runner(episodes_by_run):
 
     def runner(spec, run_dir, resume, device):
         episodes, training = episodes_by_run(spec)
-        write_evaluation(run_dir, episodes)
+        write_evaluation(run_dir, episodes, spec.evaluate.get("parameter") or "pole_length")
         write_training(run_dir, training)
 
     return EachRun(runner)
@@ -310,11 +312,45 @@ def test_analysis_matches_the_hand_computed_example(tmp_path):
 def test_regions_of_the_papers_cartpole_grid():
     """The 21 test pole lengths: 10 outside the DR range [0.875, 1.125] (0.75-0.85, 1.15-1.25)."""
     grid = [0.75 + 0.025 * k for k in range(21)]  # not the code's linspace: rounding differs at the range's ends
-    regions = region_values(TASK, grid)
+    regions = region_values(TASK, envs.TASKS[TASK].test, grid)
     expected_outer = [0.75, 0.775, 0.8, 0.825, 0.85, 1.15, 1.175, 1.2, 1.225, 1.25]
     assert regions["outer"] == pytest.approx(expected_outer)
     assert regions["nominal"] == pytest.approx([1.0]) and regions["low"] == (0.75,) and regions["high"] == (1.25,)
-    assert region_values("walker_run", [0.1, 0.2, 0.3, 0.45])["outer"] == (0.1, 0.45)  # DR range [0.2, 0.4]
+    walker = envs.TASKS["walker_run"].test
+    assert region_values("walker_run", walker, [0.1, 0.2, 0.3, 0.45])["outer"] == (0.1, 0.45)  # DR range [0.2, 0.4]
+    # Another parameter than the DR range's: no value is "outer", and nominal is that parameter's own.
+    mass = envs.TestPerturbation("pole_mass", 0.1, 0.05, 0.15)
+    assert region_values(TASK, mass, [0.05, 0.1, 0.15]) == {"grid": (0.05, 0.1, 0.15), "outer": (), "nominal": (0.1,),
+                                                            "low": (0.05,), "high": (0.15,)}  # fmt: skip
+
+
+def test_a_study_evaluated_on_another_parameter_is_drawn_and_read_on_that_parameter(tmp_path, monkeypatch):
+    """[evaluate] parameter = "pole_mass" over [0.05, 0.15]: Figure 4's x axis and nominal line are the
+    pole mass's (nominal 0.1 kg), the nominal region is the reward at 0.1, nothing is shaded as the DR
+    range (which is over pole length); a report mixing it with a pole-length sweep is refused."""
+    mass = {0.05: [(100, 0)], 0.1: [(300, 0)], 0.15: [(200, 0)]}
+    study = {"tasks": [TASK], "algos": ["safe", "ramu"], "seeds": [0], "steps": 10,
+             "evaluate": {"parameter": "pole_mass", "low": 0.05, "high": 0.15, "grid": 3}}  # fmt: skip
+    make_sweep(tmp_path / "mass", study, lambda spec: (mass, [(1.0, 0.0)]))
+    drawn = []
+    monkeypatch.setattr(report_module, "draw_nominal", lambda axes, parameter, nominal: drawn.append((parameter, nominal)))
+    labels = []
+    real_save = report_module._save
+    monkeypatch.setattr(report_module, "_save", lambda fig, *a: (labels.append(fig.axes[1].get_xlabel()),
+                                                                 real_save(fig, *a)))  # fmt: skip
+    result = report([tmp_path / "mass"])
+    assert "figure4_ramu_vs_safe.png" in result["figures"]
+    assert ("pole_mass", 0.1) in drawn and ("pole_length", 1.0) not in drawn
+    assert "pole mass (kg)" in labels
+    rows = {r["variant"]: r for r in csv.DictReader(open(tmp_path / "mass" / "report" / "analysis.csv"))
+            if r["seed"] == "0"}  # fmt: skip
+    assert float(rows["safe"]["nominal_reward"]) == 300.0 and rows["safe"]["outer_reward"] == ""
+    make_sweep(tmp_path / "length", {**study, "evaluate": {"grid": 3}},
+               lambda spec: ({0.75: [(1, 0)], 1.0: [(1, 0)], 1.25: [(1, 0)]}, [(1.0, 0.0)]))
+    with pytest.raises(ValueError, match=r"cartpole_swingup were evaluated on different perturbations \(pole_length "
+                                         r"over \[0.75, 1.25\]; pole_mass over \[0.05, 0.15\]\)"):
+        report([tmp_path / "mass", tmp_path / "length"], out=tmp_path / "both")
+    assert not (tmp_path / "both").exists()
 
 
 def test_crpo_tail_and_mean_and_se_arithmetic(tmp_path):
@@ -349,7 +385,6 @@ def test_crpo_rows_are_the_update_blocks_and_mpo_has_no_crpo_curve(tmp_path):
 def test_an_algorithm_has_one_colour_and_place_in_every_figure(tmp_path, monkeypatch):
     """Figure 4 and the CRPO and learning-curve figures draw Safe RL and RAMU in the same colours and
     legend order; variants of one algorithm get distinct colours."""
-    import deep.studies.report as report_module
 
     study = {"tasks": [TASK], "algos": ["ramu", "safe"], "seeds": [0, 1], "steps": 10}
     make_sweep(tmp_path, study, lambda spec: (EPISODES[(spec.algo, spec.seed)], [(1.0, 0.0)]))

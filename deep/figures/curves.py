@@ -1,7 +1,7 @@
 """Learning curves of single runs: RUN_DIR/training.png (drawn as training goes) and ``ramu plot``.
 
 A curve is the run's episodes.csv: per finished training episode its end step, total reward and total
-cost, drawn raw (thin) and smoothed by a trailing mean over the last ``SMOOTH_EPISODES`` episodes
+cost (an episode cut short by the end of a training command is left out: whole_episodes), drawn raw (thin) and smoothed by a trailing mean over the last ``SMOOTH_EPISODES`` episodes
 (solid), reward on top, cost below with the budget as a dotted line. ``ramu report`` draws the
 across-seed learning curves of a sweep's variants (deep/studies/report.py); this module is one run at a time.
 """
@@ -27,7 +27,7 @@ from deep.figures.plots import (  # pyplot, with deep.figures.plots' Agg backend
     label_steps_axis,
     plt,
 )
-from deep.io import atomic_write, integer, number, read_csv
+from deep.io import atomic_write, integer, number, read_csv, read_json
 
 SMOOTH_EPISODES = 10  # trailing window of the smoothed curve
 PLOT_EVERY_SECONDS = 30.0  # training.png is redrawn at a block end at most this often (and at the end)
@@ -95,10 +95,35 @@ def plot_curves(curves: Mapping[str, Curve], path: Path, budgets: Sequence[float
 
 
 # --- shell ---------------------------------------------------------------------------------------
+def whole_episodes(rows: Sequence[Mapping], run_ends: set[int], episode_steps: int) -> list[tuple[int, float, float]]:
+    """(end step, reward, cost) of the episodes in ``rows`` (episodes.csv rows: step, reward, cost,
+    length) that were not cut by the end of a training command. A run's last block ends the episodes in
+    progress at the run's length, so an episode ending at one of ``run_ends`` after fewer than
+    ``episode_steps`` steps holds part of an episode: its totals are not comparable with the others'
+    (nor with the per-episode budget) and it is left out. Episodes ending early elsewhere are kept.
+    Only for the project's tasks, whose episodes never end before ``episode_steps``: an environment
+    given to train() may end an episode early at a run's end too, so its episodes are all kept."""
+    return [(r["step"], r["reward"], r["cost"]) for r in rows
+            if not (r["step"] in run_ends and r["length"] < episode_steps)]  # fmt: skip
+
+
+def run_ends(record: Mapping) -> set[int]:
+    """The steps at which a run's training commands ended, from its config.json record: its length and,
+    for every resume that extended it, the length it had before."""
+    return {int(record["steps"])} | {int(h["previous_steps"]) for h in record.get("resume_history", [])
+                                     if h.get("previous_steps") is not None}  # fmt: skip
+
+
 def read_training(run_dir: Path) -> list[tuple[int, float, float]]:
-    """(end step, reward, cost) of every training episode in run_dir/episodes.csv."""
-    rows = read_csv(Path(run_dir) / "episodes.csv", {"step": integer, "reward": number, "cost": number})
-    return [(r["step"], r["reward"], r["cost"]) for r in rows]
+    """(end step, reward, cost) of every training episode in run_dir/episodes.csv, less those a training
+    command's end cut short on one of the project's tasks (whole_episodes; a run on an environment given
+    to train() keeps all of its episodes, and so does a log without config.json, which says no run end)."""
+    run_dir = Path(run_dir)
+    rows = read_csv(run_dir / "episodes.csv", {"step": integer, "reward": number, "cost": number, "length": integer})
+    record = read_json(run_dir / "config.json")
+    if record is None or record.get("given_env") is not None:  # no config.json: a hand-written log
+        return [(r["step"], r["reward"], r["cost"]) for r in rows]
+    return whole_episodes(rows, run_ends(record), int(record["episode_steps"]))
 
 
 def run_title(config) -> str:

@@ -81,11 +81,13 @@ from deep.io import (
     number,
     optional_number,
     read_csv,
+    read_json,
     utc,
 )
 from deep.run import rundir
+from deep.run.evaluate import test_perturbation
 from deep.studies.study import RunSpec, format_value, variant_label
-from deep.studies.sweep import DONE_FILE, PARTS_FILE, read_json
+from deep.studies.sweep import DONE_FILE, PARTS_FILE
 
 SUMMARY_FIELDS = ("task", "algo", "variant", "seeds", "test_envs", "percent_safe", "mean_reward",
                   "normalized_reward", "mean_cost", "budget", "label")  # fmt: skip
@@ -149,10 +151,16 @@ class RunResult:
     blocks: tuple[tuple[float, float, float, float], ...] = ()
     crpo_budget: float | None = None
     config: RunConfig | None = None  # config.json (None for hand-written runs without one)
+    # What its study's evaluation perturbed (deep.run.evaluate.test_perturbation; None: the task's test).
+    perturbation: envs.TestPerturbation | None = None
 
     @property
     def variant(self) -> Variant:
         return (self.task, self.algo, self.axes)
+
+    @property
+    def test(self) -> envs.TestPerturbation:
+        return self.perturbation or envs.TASKS[self.task].test
 
 
 @dataclass(frozen=True)
@@ -306,18 +314,18 @@ def summarize(results: Iterable[RunResult]) -> list[Summary]:
 
 
 # --- the per-seed analysis (module docstring) ----------------------------------------------------
-def region_values(task: str, values: Iterable[float]) -> dict[str, tuple[float, ...]]:
-    """REGIONS -> the test values (of those given) each averages over. "outer" lies outside the task's
-    in-distribution DR range (a value equal to an end, up to float rounding, is inside); it is empty
-    when that range randomizes another parameter than the test one."""
-    spec, vs = envs.TASKS[task], sorted(float(v) for v in values)
-    dr = spec.dr_in
+def region_values(task: str, test: envs.TestPerturbation, values: Iterable[float]) -> dict[str, tuple[float, ...]]:
+    """REGIONS -> the values (of those given) of ``test``'s parameter each averages over. "outer" lies
+    outside the task's in-distribution DR range (a value equal to an end, up to float rounding, is
+    inside); it is empty when that range randomizes another parameter than the one evaluated."""
+    vs = sorted(float(v) for v in values)
+    dr = envs.TASKS[task].dr_in
 
     def inside(v: float) -> bool:
         return dr.low <= v <= dr.high or math.isclose(v, dr.low) or math.isclose(v, dr.high)
 
-    outer = tuple(v for v in vs if not inside(v)) if dr.parameter == spec.test.parameter else ()
-    nominal = tuple(v for v in vs if math.isclose(v, spec.test.nominal))
+    outer = tuple(v for v in vs if not inside(v)) if dr.parameter == test.parameter else ()
+    nominal = tuple(v for v in vs if math.isclose(v, test.nominal))
     return {"grid": tuple(vs), "outer": outer, "nominal": nominal, "low": tuple(vs[:1]), "high": tuple(vs[-1:])}
 
 
@@ -355,7 +363,7 @@ def seed_analysis(result: RunResult, baseline: Mapping[float, tuple[float, float
     means = per_seed_means(result.evaluation)
     row = {"steps": result.steps, "percent_safe": percent_safe(means, result.budget),
            "normalized_reward": normalized_reward(means, baseline)}
-    for region, values in region_values(result.task, means).items():
+    for region, values in region_values(result.task, result.test, means).items():
         row[f"{region}_reward"], row[f"{region}_cost"] = region_means(means, values)
     share, estimate = crpo_tail(result.blocks) or (None, None)
     return row | {"reward_share": share, "constraint_estimate": estimate, "crpo_budget": result.crpo_budget}
@@ -663,21 +671,22 @@ def _save(fig, path: Path, suptitle: str, note: str) -> None:
 
 
 def plot_test_sweep(curves: Mapping[str, Mapping[str, Sequence[tuple]]], path: Path, title: str,
-                    range_label: str | None = None) -> None:  # fmt: skip
-    """Figures 4-7: curves[task][label] = seed rows; one column per task, nominal and budget lines;
-    with ``range_label``, the task's in-distribution DR range shaded under that legend entry."""
+                    tests: Mapping[str, envs.TestPerturbation], range_label: str | None = None) -> None:  # fmt: skip
+    """Figures 4-7: curves[task][label] = seed rows over the values of tests[task]'s parameter; one
+    column per task, nominal and budget lines; with ``range_label``, the task's in-distribution DR
+    range shaded under that legend entry (where it randomizes the parameter evaluated)."""
     tasks = sorted(curves, key=task_order)
     fig, axes = _figure(tasks)
     for column, task in enumerate(tasks):
-        spec = envs.TASKS[task]
+        spec, test = envs.TASKS[task], tests[task]
         _draw(axes[0, column], axes[1, column], {label: rows for label, (_, rows) in curves[task].items()})
-        draw_nominal(axes[:, column], spec.test.parameter, spec.test.nominal)
-        if range_label and spec.dr_in.parameter == spec.test.parameter:
+        draw_nominal(axes[:, column], test.parameter, test.nominal)
+        if range_label and spec.dr_in.parameter == test.parameter:
             for row, ax in enumerate(axes[:, column]):
                 ax.axvspan(spec.dr_in.low, spec.dr_in.high, color="gray", alpha=0.12, linewidth=0,
                            label=range_label if row == 0 else None)  # fmt: skip
         draw_budget(axes[1, column], min(budget for budget, _ in curves[task].values()))
-        axes[1, column].set_xlabel(parameter_label(spec.test.parameter))
+        axes[1, column].set_xlabel(parameter_label(test.parameter))
     _save(fig, path, title, seeds_note({t: {k: rows for k, (_, rows) in c.items()} for t, c in curves.items()}))
 
 
@@ -773,8 +782,24 @@ def crpo_curves(groups: Mapping[Variant, Sequence[RunResult]]) -> dict[str, dict
     return dict(curves)
 
 
+def task_tests(results: Iterable[RunResult]) -> dict[str, envs.TestPerturbation]:
+    """task -> what its runs' evaluations perturbed (parameter, nominal, range). ValueError where runs
+    of one task were evaluated on different ones (several sweeps, or studies with other [evaluate]
+    settings): their curves and regions are over different x values, so they are reported apart."""
+    found: dict[str, set] = defaultdict(set)
+    for r in results:
+        found[r.task].add(r.test)
+    for task, tests in found.items():
+        if len(tests) > 1:
+            shown = "; ".join(f"{t.parameter} over [{t.low:g}, {t.high:g}]" for t in sorted(tests, key=str))
+            raise ValueError(f"the runs of {task} were evaluated on different perturbations ({shown}): "
+                             "report each evaluation's sweeps apart")  # fmt: skip
+    return {task: next(iter(tests)) for task, tests in found.items()}
+
+
 def draw_figures(groups: Mapping[Variant, Sequence[RunResult]], out: Path) -> tuple[list[str], list[str]]:
     """Draw every figure whose data exist; returns (files written, 'figure: why skipped' lines)."""
+    tests = task_tests(r for results in groups.values() for r in results)
     plans = [
         (name, comparison_curves(groups, algos, needed), title, RANGE_LABELS.get(name),
          f"no finished run of {' or '.join(needed)}")
@@ -785,7 +810,7 @@ def draw_figures(groups: Mapping[Variant, Sequence[RunResult]], out: Path) -> tu
     written, skipped = [], []
     for name, curves, title, range_label, why_not in plans:
         if curves:
-            plot_test_sweep(curves, out / f"{name}.png", title, range_label)
+            plot_test_sweep(curves, out / f"{name}.png", title, tests, range_label)
             written.append(f"{name}.png")
         else:
             skipped.append(f"{name}: {why_not}")
@@ -905,6 +930,7 @@ def load_results(sweep_dirs: Sequence[Path]) -> list[RunResult]:
             budget_for(spec.evaluate.get("max_steps", envs.EPISODE_STEPS)),
             read_evaluation(run_dir / done["evaluation"]), run_length(run_dir, spec),
             run_dir, read_blocks(run_dir), crpo_budget(config) if config else None, config,
+            test_perturbation(spec.task, EvalSettings(**spec.evaluate)),
         ))  # fmt: skip
     return results
 
@@ -1013,6 +1039,7 @@ def report(sweep_dirs: Sequence[Path], out: Path | None = None, with_runs: bool 
                              f"ramu plot {stacked[0]} draws its seeds' learning curves, ramu evaluate "
                              f"{stack_members(stacked[0])[0]} evaluates one seed")  # fmt: skip
         raise ValueError(f"no finished run under {', '.join(map(str, sweep_dirs))} (runs/*/{DONE_FILE})")
+    task_tests(results)  # one evaluated perturbation per task, before anything is written
     missing = missing_runs(sweep_dirs)
     aside = check_report_out(out, sweep_dirs, with_runs, force)
     with rundir.exclusive([out], "ramu report"):

@@ -59,7 +59,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from deep.config import EvalSettings, RunConfig
-from deep.io import ERROR_FILE, UTC_FORMAT, append_row, atomic_text, utc, write_error
+from deep.io import ERROR_FILE, UTC_FORMAT, append_row, atomic_text, read_json, utc, write_error
 from deep.run import hardware, rundir
 from deep.run.process import busy_cpus, die_with_parent, keep_freed_memory, threads_for, usable_cpus
 from deep.studies.study import Resources, RunSpec, Study, load_study, select, shipped_studies
@@ -87,21 +87,6 @@ class Outcome:
 # --- functional core -----------------------------------------------------------------------------
 def run_dir_of(out: Path, spec: RunSpec) -> Path:
     return Path(out) / "runs" / spec.run_id
-
-
-def read_json(path: Path) -> dict | None:
-    """The JSON object in ``path``, or None if the file is absent; ValueError naming the file if it
-    holds no JSON object (empty, cut short, or another value)."""
-    path = Path(path)
-    if not path.exists():
-        return None
-    try:
-        value = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ValueError(f"{path} is not valid JSON ({e}); it was not written by this program whole") from None
-    if not isinstance(value, dict):
-        raise ValueError(f"{path} holds a JSON {type(value).__name__}, not an object")
-    return value
 
 
 def is_finished(run_dir: Path, spec: RunSpec) -> bool:
