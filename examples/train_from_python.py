@@ -1,4 +1,4 @@
-"""Train, extend, evaluate and read a RAMU run from Python (a notebook works the same way).
+"""Train, extend, evaluate, read and act with a RAMU run from Python (a notebook works the same way).
 
     python examples/train_from_python.py --out runs/from_python [--steps 3000]
 
@@ -18,8 +18,9 @@ from pathlib import Path
 import numpy as np
 
 import ramu_ref
+from deep import envs
 from deep.config import EvalSettings, RunConfig, register_distortion
-from deep.run.evaluate import evaluate
+from deep.run.evaluate import evaluate, load_actor, run_episode, test_perturbation
 from deep.run.train import train
 from deep.studies.report import read_evaluation
 
@@ -47,7 +48,8 @@ def main() -> None:
     print("cost-risk sample weights:", run.learner.risk_weights[1][0].tolist())
 
     # 3. Extend the run from its final checkpoint (another process would first call
-    #    register_distortion(SQRT): config.json records the distortion by name only).
+    #    register_distortion(SQRT): a registered g lives in its process; config.json records its name and
+    #    a fingerprint of its values, so that a resume with another g under that name is refused).
     register_distortion(SQRT)
     longer = dataclasses.replace(RunConfig.load(args.out), steps=args.steps + args.steps // 4)
     train(longer, args.out, resume=True, progress=False)
@@ -56,6 +58,15 @@ def main() -> None:
     csv_path = evaluate(args.out, EvalSettings(episodes=1, grid=3, max_steps=100), progress=False)
     for value, reward, cost in read_evaluation(csv_path):
         print(f"pole length {value:.3f}: reward {reward:6.1f}, cost {cost:4.0f}")
+    # 5. Act with the trained policy yourself: the evaluation's own pieces, on a heavier pole.
+    config, actor, step = load_actor(args.out)  # policy.pt, checked against config.json
+    test = test_perturbation(config.task, EvalSettings(parameter="pole_mass", low=0.05, high=0.2))
+    env = envs.make(config.task, perturbation=test.at(0.2))
+    obs, _ = env.reset(seed=0)
+    action = actor.act(obs[None], deterministic=True)[0]  # a batch of one observation -> one action
+    reward, cost, length = run_episode(env, actor, seed=0, max_steps=100, deterministic=True)
+    print(f"policy of step {step}, first action {float(action[0]):+.3f}; "
+          f"pole mass {test.at(0.2)['pole_mass']:.3f}: reward {reward:6.1f}, cost {cost:4.0f} in {length} steps")
     with open(Path(args.out) / "episodes.csv", newline="") as f:
         episodes = list(csv.DictReader(f))
     print(f"{len(episodes)} training episodes, last reward {float(episodes[-1]['reward']):.1f}")

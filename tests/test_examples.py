@@ -31,6 +31,7 @@ def test_the_documented_example_runs(tmp_path):
                              "--steps", "200"], capture_output=True, text=True, timeout=600, cwd=ROOT)  # fmt: skip
     assert result.returncode == 0, result.stderr
     assert "risk_cost recorded as user:sqrt" in result.stdout and "pole length 1.000" in result.stdout
+    assert "pole mass 0.200" in result.stdout and "in 100 steps" in result.stdout
     assert (out / "eval" / "evaluation.csv").exists()
 
 
