@@ -299,6 +299,10 @@ class RunConfig:
             raise ValueError(f"unknown task {self.task!r}; choose from {', '.join(sorted(envs.TASKS))}")
         if self.algo not in ALGORITHMS:
             raise ValueError(f"unknown algo {self.algo!r}; choose from {', '.join(ALGOS)}")
+        for name in ("samples", "steps", "block", "checkpoint_every", "buffer_size", "hidden", "batch_size",
+                     "episode_steps"):  # fmt: skip
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         for name in ("risk_reward", "risk_cost"):
             try:
                 distortion = resolve_distortion(getattr(self, name))
@@ -309,10 +313,6 @@ class RunConfig:
                 raise ValueError(f"--{name.replace('_', '-')}: {e}") from None
         if not 0.0 <= self.eps < 0.5:
             raise ValueError(f"--eps must lie in [0, 0.5) (factors 1 +- 2 eps stay positive), got {self.eps}")
-        for name in ("samples", "steps", "block", "checkpoint_every", "buffer_size", "hidden", "batch_size",
-                     "episode_steps"):  # fmt: skip
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if self.initial_steps < 0:
             raise ValueError(f"--initial-steps must be >= 0, got {self.initial_steps}")
         if self.seed < 0:
@@ -503,3 +503,21 @@ class EvalSettings:
             if self.grid < 2:
                 raise ValueError("--grid 1 evaluates the nominal value only; with --range give --grid >= 2")
         return self
+
+
+def test_perturbation(task: str, settings: EvalSettings) -> envs.TestPerturbation:
+    """What ``settings`` perturbs on ``task``: its parameter (default the task's test parameter), that
+    parameter's nominal value, and the range (default the task's test range, which only the test
+    parameter has). Raises ValueError naming the option for an unknown parameter, a missing range or a
+    value the parameter cannot take."""
+    spec = envs.TASKS[task]
+    name = settings.parameter if settings.parameter is not None else spec.test.parameter
+    if name not in spec.parameters:
+        raise ValueError(f"--param: {task} has no parameter {name!r}; it has {', '.join(sorted(spec.parameters))}")
+    if settings.low is None:
+        if name != spec.test.parameter:
+            raise ValueError(f"--param {name}: {task}'s test range is for {spec.test.parameter}; give --range LOW HIGH")
+        return spec.test
+    parameter = spec.parameters[name]
+    low, high = (parameter.check(v, "--range") for v in (settings.low, settings.high))
+    return envs.TestPerturbation(name, parameter.nominal, low, high)

@@ -280,7 +280,9 @@ def test_adv_evaluation_loads_only_the_agent(tmp_path):
     adversary.sync([run.extension.adversary.policy], run.learner.obs_mean, run.learner.obs_std)
     np.testing.assert_array_equal(actor.act(obs, deterministic=True), agent.act(obs, deterministic=True))
     assert not np.array_equal(actor.act(obs, deterministic=True), adversary.act(obs, deterministic=True))
-    assert set(torch.load(tmp_path / "policy.pt", weights_only=True)) == {"policy", "obs_mean", "obs_std", "step"}
+    saved = torch.load(tmp_path / "policy.pt", weights_only=True)
+    assert set(saved) == {"policy", "obs_mean", "obs_std", "step", "run"}  # the agent's policy, nothing of the adversary
+    assert saved["run"] == config.fingerprint()
 
 
 # --- CLI -----------------------------------------------------------------------------------------

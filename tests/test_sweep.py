@@ -198,15 +198,27 @@ def test_changed_settings_are_refused_not_mixed(tmp_path):
         sweep(changed, tmp_path, workers=0, runner=EachRun(never_called), progress=False)
 
 
-def test_cli_exit_code_and_failure_summary(tmp_path, capsys):
-    """A run that fails (here: a setting RunConfig rejects) gives exit code 1 and a summary naming it."""
-    study = tmp_path / "bad.toml"
-    study.write_text(
-        'tasks = ["cartpole_swingup"]\nalgos = ["safe"]\nseeds = 1\nsteps = 10\n[train]\neps = 0.7\n'
-    )
+def test_cli_exit_code_and_failure_summary(tmp_path, capsys, monkeypatch):
+    """A setting RunConfig rejects is refused when the study is read, before any run (exit 2, naming
+    it); a run that fails while training gives exit code 1 and a summary naming it and its error."""
+    import deep.run.train as train_module
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text('tasks = ["cartpole_swingup"]\nalgos = ["ramu"]\nseeds = 1\nsteps = 10\n[train]\neps = 0.7\n')
+    with pytest.raises(SystemExit) as exit_:
+        main([str(bad), "--out", str(tmp_path / "bad"), "--workers", "0", "--no-progress"])
+    assert exit_.value.code == 2 and "--eps must lie in" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+    study = tmp_path / "fails.toml"
+    study.write_text('tasks = ["cartpole_swingup"]\nalgos = ["safe"]\nseeds = 1\nsteps = 10\n')
+
+    def diverges(*args, **kwargs):
+        raise FloatingPointError("the critic loss is NaN")
+
+    monkeypatch.setattr(train_module, "train", diverges)  # the runner imports it at each call
     assert main([str(study), "--out", str(tmp_path / "out"), "--workers", "0", "--no-progress"]) == 1
     err = capsys.readouterr().err
-    assert "1 run(s) failed" in err and "cartpole_swingup__safe__seed0" in err and "--eps must lie in" in err
+    assert "1 run(s) failed" in err and "cartpole_swingup__safe__seed0" in err and "the critic loss is NaN" in err
     assert main([str(study), "--out", str(tmp_path / "out"), "--list"]) == 0
     assert capsys.readouterr().out.split() == ["cartpole_swingup__safe__seed0"]
 

@@ -19,7 +19,7 @@ from tqdm import tqdm
 from deep import envs
 from deep.agent.actor import Actor, single_threaded
 from deep.agent.networks import GaussianPolicy
-from deep.config import EvalSettings, RunConfig
+from deep.config import EvalSettings, RunConfig, test_perturbation
 from deep.figures.plots import plot_evaluation
 from deep.io import atomic_write_many, csv_text, text_digest, utc
 from deep.run import rundir
@@ -28,24 +28,6 @@ from deep.seeding import stream_seed
 
 RESULT_FIELDS = ("parameter", "value", "episode", "reward", "cost", "length")
 PROTOCOL_FILE = "evaluation.json"
-
-
-def test_perturbation(task: str, settings: EvalSettings) -> envs.TestPerturbation:
-    """What ``settings`` perturbs on ``task``: its parameter (default the task's test parameter), that
-    parameter's nominal value, and the range (default the task's test range, which only the test
-    parameter has). Raises ValueError naming the option for an unknown parameter, a missing range or a
-    value the parameter cannot take."""
-    spec = envs.TASKS[task]
-    name = settings.parameter if settings.parameter is not None else spec.test.parameter
-    if name not in spec.parameters:
-        raise ValueError(f"--param: {task} has no parameter {name!r}; it has {', '.join(sorted(spec.parameters))}")
-    if settings.low is None:
-        if name != spec.test.parameter:
-            raise ValueError(f"--param {name}: {task}'s test range is for {spec.test.parameter}; give --range LOW HIGH")
-        return spec.test
-    parameter = spec.parameters[name]
-    low, high = (parameter.check(v, "--range") for v in (settings.low, settings.high))
-    return envs.TestPerturbation(name, parameter.nominal, low, high)
 
 
 def test_values(test: envs.TestPerturbation, grid: int) -> np.ndarray:

@@ -57,7 +57,7 @@ from pathlib import Path
 import numpy as np
 
 from deep import envs
-from deep.config import ALGORITHMS, EvalSettings, RunConfig, discounted_budget
+from deep.config import ALGORITHMS, EvalSettings, RunConfig, discounted_budget, test_perturbation
 from deep.figures.curves import budget_for, read_training, stack_members
 from deep.figures.plots import (
     COST_LABEL,
@@ -85,7 +85,6 @@ from deep.io import (
     utc,
 )
 from deep.run import rundir
-from deep.run.evaluate import test_perturbation
 from deep.studies.study import RunSpec, format_value, variant_label
 from deep.studies.sweep import DONE_FILE, PARTS_FILE
 
