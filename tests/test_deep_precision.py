@@ -18,7 +18,7 @@ from test_deep_helpers import ACTION_DIM, OBS_DIM, random_batch, small_hp, small
 from deep.agent import mpo
 from deep.agent.adversary import Adversary, adversary_losses
 from deep.agent.learner import Learner
-from deep.agent.networks import Critics, tanh
+from deep.agent.networks import TANH_CLAMP, Critics, tanh
 from deep.agent.update import critic_targets, estep_values, losses, normalize, sample_noise, target_spec
 from deep.config import Hyperparameters
 from deep.run.train import RunConfig, train
@@ -146,6 +146,21 @@ def test_bf16_tanh_routes():
     exact = torch.tanh(xb.double())
     # One bf16 rounding of a value within 2e-7 of tanh: at most one bf16 ulp (2^-8 relative) away.
     assert ((got - exact).abs() <= exact.abs() * 2.0**-8 + 2e-7).all()
+
+
+def test_compiled_float32_tanh_is_within_four_ulps_of_tanh_with_its_derivative():
+    """Under torch.compile on the CPU, float32 tanh is tanh_rational: within 3.1 float32 ulps of the
+    float64 tanh over [-20, 20] and down to 1e-30 (measured 2.7), its derivative within 1e-6 of
+    1 - tanh^2 and finite everywhere (0 beyond the clamp, where tanh's is < 5e-7); eager is torch.tanh."""
+    x = torch.cat([torch.linspace(-20, 20, 400_001), torch.logspace(-30, 1.3, 20_000), -torch.logspace(-30, 1.3, 20_000),
+                   torch.tensor([0.0, TANH_CLAMP, -TANH_CLAMP, 1e4, -1e4])]).requires_grad_(True)  # fmt: skip
+    got = torch.compile(tanh, dynamic=False)(x)
+    exact = torch.tanh(x.detach().double())
+    ulp = torch.finfo(torch.float32).eps * exact.float().double().abs().clamp(min=torch.finfo(torch.float32).tiny)
+    assert ((got.detach().double() - exact).abs() <= 4 * ulp).all()
+    got.sum().backward()
+    assert torch.isfinite(x.grad).all() and (x.grad.double() - (1 - exact**2)).abs().max() < 1e-6
+    assert torch.equal(tanh(x.detach()), torch.tanh(x.detach()))  # eager float32: torch's own
 
 
 def test_bf16_keeps_float32_masters_and_float32_outputs():

@@ -129,20 +129,44 @@ def mlp_forward(
     return linear(b_out, h, w_out).float()
 
 
+# tanh x = x P(x^2) / Q(x^2) on |x| <= TANH_CLAMP (a rational fit of the relative error, 4 + 4 terms;
+# benchmarks/README.md): within 3.1 float32 ulps of tanh everywhere once |x| is clamped, since float32
+# tanh rounds to within 3 ulps of 1 beyond the clamp. Coefficients from the lowest power up.
+TANH_P = (0.9999999976285247, 0.13460606730275892, 0.003591031357015731, 2.223161843467134e-05, 1.5745733502848916e-08)
+TANH_Q = (1.0, 0.46793936401663777, 0.0262375490027031, 0.00034437336753139814, 8.722052039263526e-07)
+TANH_CLAMP = 7.90531110763549805
+
+
 def tanh(x: torch.Tensor) -> torch.Tensor:
-    """tanh(x), with faster routes for bf16 on the CPU, where torch's bf16 tanh runs ~5x slower than
-    its float32 one (4.5 vs 0.9 ms on 5.2M values, benchmarks/README.md). Eager: computed in float32 and
-    rounded once to bf16 (the exact bf16 rounding of float32 tanh). Under ``torch.compile``, where
-    Inductor's tanh is slow in both dtypes: tanh x = 1 - 2 / (1 + exp(2x)) (exact at both
-    saturations, exp overflowing to inf gives 1), which Inductor vectorizes; its absolute error
-    is <= 2e-7 (measured 1.8e-7 on [-12, 12]), far below bf16's resolution of the result
-    (tests/test_deep_precision.py). float32, and any dtype on CUDA, take ``torch.tanh``.
+    """tanh(x), with faster routes on the CPU. Eager: torch.tanh in float32; bf16 is computed in
+    float32 and rounded once (torch's bf16 tanh runs ~5x slower than its float32 one, 4.5 vs 0.9 ms on
+    5.2M values, benchmarks/README.md). Under ``torch.compile``, where Inductor's tanh runs ~4x slower
+    than an exp on the same values (benchmarks/README.md): float32 takes ``tanh_rational`` (within
+    3.1 float32 ulps of tanh, tests/test_deep_precision.py); bf16 takes tanh x = 1 - 2 / (1 + exp(2x)),
+    whose absolute error, <= 2e-7, is far below bf16's resolution. Any dtype on CUDA takes torch.tanh.
     """
-    if x.dtype != torch.bfloat16 or x.device.type != "cpu":
+    if x.device.type != "cpu":
         return torch.tanh(x)
     if torch.compiler.is_compiling():
-        return 1.0 - 2.0 / (1.0 + torch.exp(2.0 * x))
-    return torch.tanh(x.float()).to(x.dtype)
+        if x.dtype == torch.float32:
+            return tanh_rational(x)
+        if x.dtype == torch.bfloat16:
+            return 1.0 - 2.0 / (1.0 + torch.exp(2.0 * x))
+    if x.dtype == torch.bfloat16:
+        return torch.tanh(x.float()).to(x.dtype)
+    return torch.tanh(x)
+
+
+def tanh_rational(x: torch.Tensor) -> torch.Tensor:
+    """tanh as x P(x^2) / Q(x^2) (TANH_P, TANH_Q) on x clamped to +-TANH_CLAMP: fused multiply-adds and
+    one division, which Inductor vectorizes into the loop around it (its own tanh costs 3.6x an exp of
+    the same values on the CPU). The clamp makes the derivative 0 beyond it (tanh's is < 5e-7 there)."""
+    x = x.clamp(-TANH_CLAMP, TANH_CLAMP)
+    square = x * x
+    p, q = torch.full_like(x, TANH_P[-1]), torch.full_like(x, TANH_Q[-1])
+    for a, b in zip(reversed(TANH_P[:-1]), reversed(TANH_Q[:-1])):
+        p, q = p * square + a, q * square + b
+    return x * p / q
 
 
 def cast(params: MlpParams, dtype: torch.dtype) -> MlpParams:
