@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import re
 
 import numpy as np
@@ -656,3 +657,32 @@ def test_damaged_training_logs_and_completion_records_are_refused_by_name(tmp_pa
     with pytest.raises(SystemExit):
         main([str(a)])
     assert re.search(r"done.json is not valid JSON", capsys.readouterr().err)
+
+
+def test_the_secondary_readings_put_dr_in_safe_rls_place_by_the_same_criteria(tmp_path):
+    """With safe, ramu and dr: one comparison row of RAMU against DR beside each against Safe RL (DR
+    against Safe RL is not repeated), its differences as by hand, and analysis.md's secondary tables.
+    By hand (outer = pole lengths 0.75 and 1.25): RAMU's per-seed outer costs 80, 70 (mean 75, se 5),
+    DR's 100, 80 (mean 90, se 10): difference -15 +- hypot(5, 10), RAMU's at most DR's in 2 of 2 seeds;
+    % safe of the seed-averaged costs 100 (RAMU) against 66.7 (DR: 110 at 1.25), while per seed both
+    are within budget at 2 of 3 lengths, then 3 of 3 (difference 0)."""
+    dr = {0: {0.75: [(150, 80)], 1.0: [(300, 0)], 1.25: [(100, 120)]},
+          1: {0.75: [(150, 60)], 1.0: [(300, 0)], 1.25: [(100, 100)]}}  # fmt: skip
+    study = {"tasks": [TASK], "algos": ["safe", "ramu", "dr"], "seeds": [0, 1], "steps": 10}
+    make_sweep(tmp_path, study, lambda spec: (dr[spec.seed] if spec.algo == "dr" else EPISODES[(spec.algo, spec.seed)],
+                                              [(1.0, 0.0)]))  # fmt: skip
+    report([tmp_path])
+    with open(tmp_path / "report" / "comparison.csv") as f:
+        rows = {(r["variant"], r["baseline"]): r for r in csv.DictReader(f)}
+    assert set(rows) == {("ramu", "safe"), ("dr", "safe"), ("ramu", "dr")}
+    ramu_dr = rows[("ramu", "dr")]
+    assert float(ramu_dr["outer_cost_diff"]) == pytest.approx(-15.0)
+    assert float(ramu_dr["outer_cost_se"]) == pytest.approx(math.hypot(5.0, 10.0))
+    assert (ramu_dr["seeds_outer_cost_le"], ramu_dr["seeds_shared"]) == ("2", "2")
+    assert float(ramu_dr["percent_safe_diff"]) == pytest.approx(0.0)  # per seed: 2 of 3, then 3 of 3, for both
+    markdown = (tmp_path / "report" / "analysis.md").read_text()
+    assert "### Secondary (pre-registered, not part of the verdict): RAMU against DR, by the same criteria" in markdown
+    assert "### Secondary (pre-registered, not part of the verdict): DR against Safe RL, by the same criteria" in markdown
+    assert "(c) RAMU's normalized reward (against Safe RL's) >= 0.7" in markdown
+    # no blocks.csv in hand-written runs: the early-phase test cannot pass, so the reading says so
+    assert "| cartpole_swingup | yes (100.0 vs 66.7) | yes (Δ -15.0 ± 11.2) |" in markdown

@@ -378,10 +378,11 @@ def mean_and_se(values: Sequence[float | None]) -> tuple[float | None, float | N
 
 def analyze(results: Iterable[RunResult]) -> tuple[list[dict], list[dict]]:
     """(rows, comparisons): per variant (the summary's order) one row per seed, then its "mean" and
-    "se" rows; per variant with a baseline other than itself, the differences (module docstring)."""
+    "se" rows; per variant with a baseline other than itself, the differences (module docstring), then
+    those of the SECONDARY_READINGS pairs not already there (RAMU against DR)."""
     groups = group_variants(results)
     means = {k: env_means(v) for k, v in groups.items()}
-    rows, comparisons, stats = [], [], {}
+    rows, stats = [], {}
     for variant in sorted(groups, key=lambda k: (task_order(k[0]), k[1], k[2])):
         task, algo, axes = variant
         base = baseline_variant(variant, groups)
@@ -393,21 +394,28 @@ def analyze(results: Iterable[RunResult]) -> tuple[list[dict], list[dict]]:
         stats[variant] = label, base, seeds, summary
         for k, name in ((0, "mean"), (1, "se")):
             rows.append({"task": task, "variant": label, "seed": name, **{c: v[k] for c, v in summary.items()}})
-    for variant, (label, base, seeds, summary) in stats.items():
-        if base is None or base == variant:
-            continue
-        base_label, _, base_seeds, base_summary = stats[base]
-        row = {"task": variant[0], "variant": label, "baseline": base_label}
-        for c in COMPARED:
-            (mean, se), (base_mean, base_se) = summary[c], base_summary[c]
-            row[f"{c}_diff"] = None if mean is None or base_mean is None else mean - base_mean
-            row[f"{c}_se"] = None if se is None or base_se is None else math.hypot(se, base_se)
-        shared = sorted(set(seeds) & set(base_seeds))
-        outer = [(seeds[k]["outer_cost"], base_seeds[k]["outer_cost"]) for k in shared]
-        row["seeds_shared"] = len(shared)
-        row["seeds_outer_cost_le"] = None if any(None in pair for pair in outer) else sum(a <= b for a, b in outer)
-        comparisons.append(row)
-    return rows, comparisons
+    pairs = [(variant, base) for variant, (_, base, _, _) in stats.items() if base is not None and base != variant]
+    secondary = [((task, algo, ()), (task, against, ())) for task in sorted({v[0] for v in stats}, key=task_order)
+                 for algo, against in SECONDARY_READINGS if {(task, algo, ()), (task, against, ())} <= stats.keys()]  # fmt: skip
+    pairs += [pair for pair in secondary if pair not in pairs]  # DR against Safe RL is already its baseline's
+    return rows, [comparison_row(stats[variant], stats[base], variant[0]) for variant, base in pairs]
+
+
+def comparison_row(variant: tuple, base: tuple, task: str) -> dict:
+    """COMPARISON_FIELDS of a variant against another, from analyze's (label, baseline, per-seed rows,
+    mean and se) of each: the differences of the means, their standard errors, and in how many shared
+    seeds the variant's outer cost is at most the other's."""
+    (label, _, seeds, summary), (base_label, _, base_seeds, base_summary) = variant, base
+    row = {"task": task, "variant": label, "baseline": base_label}
+    for c in COMPARED:
+        (mean, se), (base_mean, base_se) = summary[c], base_summary[c]
+        row[f"{c}_diff"] = None if mean is None or base_mean is None else mean - base_mean
+        row[f"{c}_se"] = None if se is None or base_se is None else math.hypot(se, base_se)
+    shared = sorted(set(seeds) & set(base_seeds))
+    outer = [(seeds[k]["outer_cost"], base_seeds[k]["outer_cost"]) for k in shared]
+    row["seeds_shared"] = len(shared)
+    row["seeds_outer_cost_le"] = None if any(None in pair for pair in outer) else sum(a <= b for a, b in outer)
+    return row
 
 
 # The robustness plan's reading of RAMU against Safe RL (docs/results.md, "The robustness study",
@@ -415,10 +423,19 @@ def analyze(results: Iterable[RunResult]) -> tuple[list[dict], list[dict]]:
 # normalized reward >= 0.7, a collapsed one < 0.5; a run is past CRPO's early phase when at least
 # half of its last TAIL_BLOCKS blocks' updates were on the reward objective.
 MODERATE_REWARD, COLLAPSED_REWARD, PAST_EARLY_PHASE = 0.7, 0.5, 0.5
+PRIMARY_READING = ("ramu", "safe")
+# The five-seed study's pre-registered secondary readings (docs/results.md): the same criteria with
+# in-distribution DR in Safe RL's place, and DR against Safe RL; (c) stays normalized by Safe RL's
+# reward. Reported beside the verdict, never part of it.
+SECONDARY_READINGS = (("ramu", "dr"), ("dr", "safe"))
+READING_NAMES = {"ramu": "RAMU", "safe": "Safe RL", "dr": "DR"}
 
 
-def paper_direction(summary: Sequence[Summary], rows: Sequence[Mapping], comparisons: Sequence[Mapping]) -> list[dict]:
-    """Per task with both "ramu" and "safe" (no axes): the plan's criteria and its verdict.
+def paper_direction(summary: Sequence[Summary], rows: Sequence[Mapping], comparisons: Sequence[Mapping],
+                    reading: tuple[str, str] = PRIMARY_READING) -> list[dict]:  # fmt: skip
+    """Per task with both algorithms of ``reading`` (no axes; default "ramu" against "safe", the
+    verdict; SECONDARY_READINGS put another pair in their places, written here as RAMU and Safe RL):
+    the plan's criteria and its reading.
 
     (a) RAMU's % safe (the summary's) >= Safe RL's; (b) RAMU's mean outer cost <= Safe RL's; (c)
     RAMU's normalized reward >= MODERATE_REWARD. Clear agreement also needs the outer-cost margin
@@ -437,13 +454,13 @@ def paper_direction(summary: Sequence[Summary], rows: Sequence[Mapping], compari
     table = {(r.task, r.variant): r for r in summary}
     for c in comparisons:
         task = c["task"]
-        if (c["variant"], c["baseline"]) != ("ramu", "safe"):
+        if (c["variant"], c["baseline"]) != reading:
             continue
-        ramu, safe = table[(task, "ramu")], table[(task, "safe")]
+        ramu, safe = table[(task, reading[0])], table[(task, reading[1])]
         diff, se, norm = c["outer_cost_diff"], c["outer_cost_se"], ramu.normalized_reward
         if diff is None:  # the task's DR range is not over its test parameter: no outer environments
             continue
-        runs = [r for r in rows if r["task"] == task and r["variant"] in ("ramu", "safe") and r["seed"] not in ("mean", "se")]
+        runs = [r for r in rows if r["task"] == task and r["variant"] in reading and r["seed"] not in ("mean", "se")]
         shares = [r["reward_share"] for r in runs]
         criteria = {"a": ramu.percent_safe >= safe.percent_safe, "b": diff <= 0.0,
                     "c": norm is not None and norm >= MODERATE_REWARD}  # fmt: skip
@@ -472,7 +489,7 @@ def paper_direction(summary: Sequence[Summary], rows: Sequence[Mapping], compari
             verdict = "agrees clearly" if clear else "agrees"
         else:
             verdict = "mixed: " + ", ".join(f"({k}) fails" for k, v in criteria.items() if not v)
-        found.append({"task": task, **criteria, "clear": clear, "verdict": verdict,
+        found.append({"task": task, "reading": reading, **criteria, "clear": clear, "verdict": verdict,
                       "percent_safe": (ramu.percent_safe, safe.percent_safe), "outer_cost": (diff, se),
                       "normalized_reward": norm, "seeds": (le, shared),
                       "reward_shares": shares})  # fmt: skip
@@ -485,20 +502,26 @@ def _early_run(row: Mapping) -> str:
     return f"{row['variant']} seed {row['seed']} (reward share {_fmt(row['reward_share'], 2)}{steps})"
 
 
-def direction_markdown(found: Sequence[Mapping]) -> str:
-    """paper_direction as a Markdown table ("" when no task has both algorithms)."""
+def direction_markdown(found: Sequence[Mapping], reading: tuple[str, str] = PRIMARY_READING) -> str:
+    """paper_direction of ``reading`` as a Markdown table ("" when no task has both algorithms); a
+    secondary reading is titled as one."""
     if not found:
         return ""
     yes = {True: "yes", False: "no"}
-    lines = ["| task | (a) % safe of the seed-averaged costs (summary.md), RAMU >= Safe RL | (b) outer cost, RAMU <= "
-             "Safe RL | (c) normalized reward >= "
-             f"{MODERATE_REWARD} | margin > 1 se, (b) in every seed | verdict |", "|---|---|---|---|---|---|"]  # fmt: skip
+    a, b = (READING_NAMES[algo] for algo in reading)
+    norm = "normalized reward" if reading == PRIMARY_READING else f"{a}'s normalized reward (against Safe RL's)"
+    lines = [f"| task | (a) % safe of the seed-averaged costs (summary.md), {a} >= {b} | (b) outer cost, {a} <= "
+             f"{b} | (c) {norm} >= "
+             f"{MODERATE_REWARD} | margin > 1 se, (b) in every seed | {'verdict' if reading == PRIMARY_READING else 'reading'} |",
+             "|---|---|---|---|---|---|"]  # fmt: skip
     for d in found:
         (ramu, safe), (diff, se), (le, shared) = d["percent_safe"], d["outer_cost"], d["seeds"]
         lines.append(f"| {d['task']} | {yes[d['a']]} ({ramu:.1f} vs {safe:.1f}) | {yes[d['b']]} (Δ {_pm(diff, se)}) | "
                      f"{yes[d['c']]} ({_fmt(d['normalized_reward'], 3)}) | {yes[d['clear']]} ({le} of {shared} seeds) | "
                      f"{d['verdict']} |")  # fmt: skip
-    return ("\n### RAMU against Safe RL, read by the robustness study's plan\n\n" + "\n".join(lines) +
+    title = (f"{a} against {b}, read by the robustness study's plan" if reading == PRIMARY_READING else
+             f"Secondary (pre-registered, not part of the verdict): {a} against {b}, by the same criteria")  # fmt: skip
+    return (f"\n### {title}\n\n" + "\n".join(lines) +
             "\n\nThe criteria and thresholds were fixed before that study's runs (docs/results.md, \"Analysis "
             f"plan\"; deep.studies.report.paper_direction): a run is past CRPO's early phase when >= {PAST_EARLY_PHASE} "
             f"of its last {TAIL_BLOCKS} blocks' updates were on the reward objective.\n")  # fmt: skip
@@ -1054,7 +1077,9 @@ def report(sweep_dirs: Sequence[Path], out: Path | None = None, with_runs: bool 
         atomic_csv(out / "summary.csv", SUMMARY_FIELDS, summary_csv_rows(rows))
         analysis, comparisons = analyze(results)
         direction = paper_direction(rows, analysis, comparisons)
+        secondary = {pair: paper_direction(rows, analysis, comparisons, pair) for pair in SECONDARY_READINGS}
         atomic_text(analysis_markdown(analysis, comparisons) + direction_markdown(direction)
+                    + "".join(direction_markdown(found, pair) for pair, found in secondary.items())
                     + missing_markdown(missing), out / "analysis.md")  # fmt: skip
         atomic_csv(out / "analysis.csv", ANALYSIS_FIELDS, [_csv_cells(r, ANALYSIS_FIELDS) for r in analysis])
         atomic_csv(out / "comparison.csv", COMPARISON_FIELDS, [_csv_cells(c, COMPARISON_FIELDS) for c in comparisons])
