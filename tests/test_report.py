@@ -595,8 +595,8 @@ def test_a_report_of_other_studies_is_replaced_only_when_forced_and_kept_aside(t
     assert main([str(b), "--with-runs", "--out", str(out), "--force"]) == 0
     kept = sorted(p.name for p in out.iterdir() if ".previous-" in p.name)
     assert [k.split(".previous-")[0] for k in kept] == sorted(
-        ["analysis.csv", "analysis.md", "comparison.csv", "report.json", "runs", "study.json", "summary.csv",
-         "summary.md", "parts.csv", "learning_curves.png"])  # fmt: skip
+        ["analysis.csv", "analysis.md", "comparison.csv", "final_policies.csv", "final_policies.md", "report.json",
+         "runs", "study.json", "summary.csv", "summary.md", "parts.csv", "learning_curves.png"])  # fmt: skip
     assert json.loads((out / "study.json").read_text())["name"] == "other"
 
 
@@ -686,3 +686,22 @@ def test_the_secondary_readings_put_dr_in_safe_rls_place_by_the_same_criteria(tm
     assert "(c) RAMU's normalized reward (against Safe RL's) >= 0.7" in markdown
     # no blocks.csv in hand-written runs: the early-phase test cannot pass, so the reading says so
     assert "| cartpole_swingup | yes (100.0 vs 66.7) | yes (Δ -15.0 ± 11.2) |" in markdown
+
+
+def test_final_policies_table_sets_each_runs_nominal_reward_beside_its_last_training_episodes(tmp_path):
+    """final_policies.csv: per run, the nominal evaluation reward (the mean of its episodes at pole
+    length 1.0) and the mean of its last 3 training episodes, by hand from the hand-written logs;
+    no blocks.csv, so no reward share (empty, never 0)."""
+    training = {0: [(5.0, 0.0), (1.0, 0.0), (2.0, 0.0), (3.0, 0.0)], 1: [(10.0, 0.0), (20.0, 0.0)]}
+    study = {"tasks": [TASK], "algos": ["safe", "ramu"], "seeds": [0, 1], "steps": 10}
+    make_sweep(tmp_path, study, lambda spec: (EPISODES[(spec.algo, spec.seed)], training[spec.seed]))
+    report([tmp_path])
+    with open(tmp_path / "report" / "final_policies.csv") as f:
+        rows = {(r["variant"], r["seed"]): r for r in csv.DictReader(f)}
+    # nominal (1.0): safe 300 and 400, ramu 300 and 200 (EPISODES); last 3 episodes: 2.0, 15.0
+    expected = {("safe", "0"): (300.0, 2.0), ("safe", "1"): (400.0, 15.0), ("ramu", "0"): (300.0, 2.0),
+                ("ramu", "1"): (200.0, 15.0)}  # fmt: skip
+    assert {k: (float(r["nominal_reward"]), float(r["last_episodes_reward"])) for k, r in rows.items()} == expected
+    assert all(r["last_block_reward_share"] == "" for r in rows.values())
+    markdown = (tmp_path / "report" / "final_policies.md").read_text()
+    assert "| cartpole_swingup | safe | 1 | 10 | – | 400.0 | 15.0 |" in markdown

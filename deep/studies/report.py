@@ -117,7 +117,8 @@ CRPO_PHASE = "crpo_phase"  # the constrained variants' CRPO estimate and objecti
 RUN_FILES = ("spec.json", DONE_FILE, "config.json", "episodes.csv", "blocks.csv", "eval/evaluation.csv",
              "eval/evaluation.json")  # the last: the protocol it ran (runs evaluated since it was recorded)
 REPORT_FILE = "report.json"  # a report folder's record: the studies and sources it reports, the runs missing
-REPORT_OUTPUTS = (REPORT_FILE, "summary.md", "summary.csv", "analysis.md", "analysis.csv", "comparison.csv")
+REPORT_OUTPUTS = (REPORT_FILE, "summary.md", "summary.csv", "analysis.md", "analysis.csv", "comparison.csv",
+                  "final_policies.md", "final_policies.csv")
 PROTOCOL_FIELDS = ("episodes", "grid", "max_steps", "deterministic", "seed", "parameter", "low", "high")
 
 Variant = tuple[str, str, tuple]  # (task, algo, ((axis, value), ...))
@@ -568,6 +569,44 @@ def analysis_markdown(rows: Sequence[Mapping], comparisons: Sequence[Mapping]) -
         text += ("\n" + "\n".join(lines) + "\n\nΔ: the algorithm's mean over seeds minus the baseline's; ± the "
                  "standard error of that difference, sqrt(se_a^2 + se_b^2) (seeds independent).\n")  # fmt: skip
     return text
+
+
+# The five-seed study's third secondary analysis (docs/results.md): each run's final policy beside its
+# last training episodes. Descriptive.
+LAST_EPISODES = 3
+FINAL_FIELDS = ("task", "variant", "seed", "steps", "last_block_reward_share", "nominal_reward", "last_episodes_reward")
+
+
+def final_policy_rows(results: Iterable[RunResult]) -> list[dict]:
+    """Per run (summary order, then seed): the share of its last update block's updates on the reward
+    objective (blocks.csv; None without one), its evaluation's mean reward at the nominal value of the
+    parameter evaluated (None where the grid misses it), and the mean reward of its last LAST_EPISODES
+    training episodes (read_training: whole episodes; None without a log)."""
+    rows = []
+    for r in sorted(results, key=lambda r: (task_order(r.task), r.algo, r.axes, r.seed)):
+        means = per_seed_means(r.evaluation)
+        nominal, _ = region_means(means, region_values(r.task, r.test, means)["nominal"])
+        log = r.run_dir is not None and (Path(r.run_dir) / "episodes.csv").is_file()
+        last = [reward for _, reward, _ in read_training(r.run_dir)[-LAST_EPISODES:]] if log else []
+        rows.append({"task": r.task, "variant": variant_label(r.algo, dict(r.axes)), "seed": r.seed, "steps": r.steps,
+                     "last_block_reward_share": 1.0 - r.blocks[-1][3] if r.blocks else None,
+                     "nominal_reward": nominal, "last_episodes_reward": float(np.mean(last)) if last else None})  # fmt: skip
+    return rows
+
+
+def final_policy_markdown(rows: Sequence[Mapping]) -> str:
+    """final_policy_rows as Markdown, with what the columns are."""
+    lines = ["# Final policies against the last training episodes", "",
+             "Per run: the share of its last update block's updates on the reward objective (CRPO; 1 = all "
+             "on reward), its evaluation's mean reward at the nominal value, and the mean reward of its last "
+             f"{LAST_EPISODES} training episodes. A final block mostly on the cost objective can undo a "
+             "swing-up the last episodes showed; this table says how often. Descriptive, not part of any "
+             "verdict.", "",
+             "| task | algorithm | seed | steps | reward share, last block | nominal evaluation reward | "
+             f"mean reward, last {LAST_EPISODES} episodes |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines += [f"| {r['task']} | {r['variant']} | {r['seed']} | {r['steps']:,} | {_fmt(r['last_block_reward_share'], 2)} | "
+              f"{_fmt(r['nominal_reward'])} | {_fmt(r['last_episodes_reward'])} |" for r in rows]  # fmt: skip
+    return "\n".join(lines) + "\n"
 
 
 def _csv_cells(row: Mapping, fields: Sequence[str]) -> tuple:
@@ -1083,6 +1122,9 @@ def report(sweep_dirs: Sequence[Path], out: Path | None = None, with_runs: bool 
                     + missing_markdown(missing), out / "analysis.md")  # fmt: skip
         atomic_csv(out / "analysis.csv", ANALYSIS_FIELDS, [_csv_cells(r, ANALYSIS_FIELDS) for r in analysis])
         atomic_csv(out / "comparison.csv", COMPARISON_FIELDS, [_csv_cells(c, COMPARISON_FIELDS) for c in comparisons])
+        final = final_policy_rows(results)
+        atomic_text(final_policy_markdown(final), out / "final_policies.md")
+        atomic_csv(out / "final_policies.csv", FINAL_FIELDS, [_csv_cells(r, FINAL_FIELDS) for r in final])
         written, skipped = draw_figures(group_variants(results), out)
     return {"out": out, "runs": len(results), "summary": rows, "figures": written, "skipped": skipped,
             "missing": missing, "direction": direction}  # fmt: skip
@@ -1116,7 +1158,7 @@ def run_command(args: argparse.Namespace) -> int:
     result = report(args.sweep_dirs, args.out, with_runs=args.with_runs, force=args.force)
     print(summary_markdown(result["summary"]))
     print(f"{result['runs']} finished runs; written to {result['out']}: summary.md, summary.csv, analysis.md, "
-          "analysis.csv, comparison.csv, " + ", ".join(result["figures"] or ["no figure"]))  # fmt: skip
+          "analysis.csv, comparison.csv, final_policies.md/.csv, " + ", ".join(result["figures"] or ["no figure"]))  # fmt: skip
     for line in result["skipped"]:
         print(f"skipped {line}")
     for d in result["direction"]:
