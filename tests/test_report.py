@@ -59,9 +59,9 @@ EXPECTED = {
 }  # fmt: skip
 
 
-def write_evaluation(run_dir, episodes, parameter="pole_length") -> None:
-    (run_dir / "eval").mkdir(parents=True, exist_ok=True)
-    with open(run_dir / "eval" / "evaluation.csv", "w", newline="") as f:
+def write_evaluation(run_dir, episodes, parameter="pole_length", folder="eval") -> None:
+    (run_dir / folder).mkdir(parents=True, exist_ok=True)
+    with open(run_dir / folder / "evaluation.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(RESULT_FIELDS)
         for value, rows in episodes.items():
@@ -705,3 +705,32 @@ def test_final_policies_table_sets_each_runs_nominal_reward_beside_its_last_trai
     assert all(r["last_block_reward_share"] == "" for r in rows.values())
     markdown = (tmp_path / "report" / "final_policies.md").read_text()
     assert "| cartpole_swingup | safe | 1 | 10 | – | 400.0 | 15.0 |" in markdown
+
+
+def test_a_report_of_another_evaluation_reads_each_runs_stress_folder(tmp_path):
+    """--evaluation stress: each run's stress/evaluation.csv (scripts/study/finish.py --range writes
+    it, protocol beside it: the study's but for the range 0.5-1.5), read on its own perturbation; a
+    run without one is named, not averaged; --with-runs carries the stress files along. By hand:
+    safe's stress costs 40 / 0 / 160 (seed 0) and 60 / 0 / 140 (seed 1): mean cost 400/6, outer (0.5
+    and 1.5) 100, 2 of 3 lengths within budget."""
+    study = {"tasks": [TASK], "algos": ["safe", "ramu"], "seeds": [0, 1], "steps": 10}
+    make_sweep(tmp_path / "sweep", study, lambda spec: (EPISODES[(spec.algo, spec.seed)], [(1.0, 0.0)]))
+    stress = {("safe", 0): {0.5: [(10, 40)], 1.0: [(300, 0)], 1.5: [(5, 160)]},
+              ("safe", 1): {0.5: [(20, 60)], 1.0: [(200, 0)], 1.5: [(5, 140)]},
+              ("ramu", 0): {0.5: [(10, 10)], 1.0: [(250, 0)], 1.5: [(5, 90)]}}  # ramu seed 1: none yet  # fmt: skip
+    protocol = {"episodes": 10, "grid": 21, "max_steps": 1000, "deterministic": False, "seed": 0,
+                "parameter": "pole_length", "low": 0.5, "high": 1.5, "nominal": 1.0, "policy_step": 10}  # fmt: skip
+    for (algo, seed), episodes in stress.items():
+        run_dir = tmp_path / "sweep" / "runs" / f"{TASK}__{algo}__seed{seed}"
+        write_evaluation(run_dir, episodes, folder="stress")
+        (run_dir / "stress" / "evaluation.json").write_text(json.dumps(protocol))
+    result = report([tmp_path / "sweep"], out=tmp_path / "stress", with_runs=True, evaluation="stress")
+    safe = next(r for r in result["summary"] if r.variant == "safe")
+    assert safe.mean_cost == pytest.approx(400 / 6) and safe.percent_safe == pytest.approx(200 / 3)
+    with open(tmp_path / "stress" / "analysis.csv") as f:
+        rows = {(r["variant"], r["seed"]): r for r in csv.DictReader(f)}
+    assert float(rows[("safe", "mean")]["outer_cost"]) == pytest.approx(100.0)
+    assert [line.split(":")[0] for line in result["missing"]] == [f"{TASK}__ramu__seed1"]
+    assert "stress/evaluation.csv is missing" in result["missing"][0]
+    assert json.loads((tmp_path / "stress" / "report.json").read_text())["evaluation"] == "stress"
+    assert (tmp_path / "stress" / "runs" / f"{TASK}__safe__seed0" / "stress" / "evaluation.json").is_file()

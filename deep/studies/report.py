@@ -86,7 +86,7 @@ from deep.io import (
 )
 from deep.run import rundir
 from deep.studies.study import RunSpec, format_value, variant_label
-from deep.studies.sweep import DONE_FILE, PARTS_FILE
+from deep.studies.sweep import DONE_FILE, EVAL_DIR, PARTS_FILE
 
 SUMMARY_FIELDS = ("task", "algo", "variant", "seeds", "test_envs", "percent_safe", "mean_reward",
                   "normalized_reward", "mean_cost", "budget", "label")  # fmt: skip
@@ -947,11 +947,27 @@ def run_length(run_dir: Path, spec: RunSpec) -> int:
     return config.steps if config else int(spec.train["steps"])
 
 
-def stale_evaluation(run_dir: Path, done: Mapping, spec: RunSpec) -> str | None:
+def evaluation_table(run_dir: Path, done: Mapping, evaluation: str | None = None) -> Path:
+    """The evaluation CSV a report reads: the study's (done.json's, None) or the one in the run's
+    folder ``evaluation`` (e.g. "stress", written by scripts/study/finish.py --range)."""
+    return Path(run_dir) / (done["evaluation"] if evaluation is None else f"{evaluation}/evaluation.csv")
+
+
+def recorded_perturbation(table: Path) -> envs.TestPerturbation | None:
+    """What an evaluation perturbed, from the evaluation.json beside ``table`` (None without one)."""
+    protocol = read_json(Path(table).with_suffix(".json"))
+    if protocol is None:
+        return None
+    return envs.TestPerturbation(protocol["parameter"], protocol["nominal"], protocol["low"], protocol["high"])
+
+
+def stale_evaluation(run_dir: Path, done: Mapping, spec: RunSpec, evaluation: str | None = None) -> str | None:
     """Why a finished run's evaluation cannot be averaged with its study's (evaluated with another
     protocol than its study's, or another policy than the run's last, i.e. before an extension),
-    from the evaluation.json beside it; None when it can (or when none was recorded)."""
-    table = run_dir / done["evaluation"]
+    from the evaluation.json beside it; None when it can (or when none was recorded). Another
+    ``evaluation`` than the study's keeps the study's protocol but for what it perturbs (its parameter
+    and range, which must then agree across the runs of a task: task_tests)."""
+    table = evaluation_table(run_dir, done, evaluation)
     record = table.with_suffix(".json")
     protocol = read_json(record)
     if not table.is_file():
@@ -963,7 +979,10 @@ def stale_evaluation(run_dir: Path, done: Mapping, spec: RunSpec) -> str | None:
     config = read_config(run_dir)
     if config is not None and protocol.get("run", config.fingerprint()) != config.fingerprint():
         return f"evaluated the policy of another run ({record} records run {protocol['run']})"
-    why = evaluation_mismatch(protocol, spec.evaluate, spec.task, run_length(run_dir, spec))
+    asked = spec.evaluate
+    if evaluation is not None:
+        asked = {**spec.evaluate, **{k: protocol.get(k) for k in ("parameter", "low", "high")}}
+    why = evaluation_mismatch(protocol, asked, spec.task, run_length(run_dir, spec))
     return f"evaluated with {'; '.join(why)}" if why else None
 
 
@@ -978,25 +997,28 @@ def finished_runs(sweep_dirs: Sequence[Path]) -> Iterator[tuple[Path, Mapping, R
             yield marker.parent, done, RunSpec.from_identity(done["spec"])
 
 
-def load_results(sweep_dirs: Sequence[Path]) -> list[RunResult]:
-    """Every finished run under the sweep directories whose evaluation its study can average
-    (stale_evaluation: the others are listed by missing_runs, never averaged with the rest)."""
+def load_results(sweep_dirs: Sequence[Path], evaluation: str | None = None) -> list[RunResult]:
+    """Every finished run under the sweep directories whose evaluation (the study's, or the one in
+    each run's folder ``evaluation``) its study can average (stale_evaluation: the others are listed
+    by missing_runs, never averaged with the rest)."""
     results = []
     for run_dir, done, spec in finished_runs(sweep_dirs):
-        if stale_evaluation(run_dir, done, spec):
+        if stale_evaluation(run_dir, done, spec, evaluation):
             continue
+        table = evaluation_table(run_dir, done, evaluation)
         config = read_config(run_dir)
         results.append(RunResult(
             spec.run_id, spec.task, spec.algo, spec.seed, tuple(spec.axes.items()),
             budget_for(spec.evaluate.get("max_steps", envs.EPISODE_STEPS)),
-            read_evaluation(run_dir / done["evaluation"]), run_length(run_dir, spec),
+            read_evaluation(table), run_length(run_dir, spec),
             run_dir, read_blocks(run_dir), crpo_budget(config) if config else None, config,
-            test_perturbation(spec.task, EvalSettings(**spec.evaluate)),
+            test_perturbation(spec.task, EvalSettings(**spec.evaluate)) if evaluation is None
+            else recorded_perturbation(table),
         ))  # fmt: skip
     return results
 
 
-def missing_runs(sweep_dirs: Sequence[Path]) -> list[str]:
+def missing_runs(sweep_dirs: Sequence[Path], evaluation: str | None = None) -> list[str]:
     """One line per run a report lacks: each run that a sweep's study.json names, or that has a
     directory under runs/, but has not finished (failed, with the last line of its error; unfinished:
     interrupted, or not started), or whose evaluation is stale (stale_evaluation); and a line for a
@@ -1020,7 +1042,7 @@ def missing_runs(sweep_dirs: Sequence[Path]) -> list[str]:
             else:
                 lines.append(f"{run_id}: unfinished ({'interrupted' if run_dir.exists() else 'not started'})")
     for run_dir, done, spec in finished_runs(sweep_dirs):
-        if why := stale_evaluation(run_dir, done, spec):
+        if why := stale_evaluation(run_dir, done, spec, evaluation):
             lines.append(f"{spec.run_id}: not averaged, {why}: re-evaluate it with its study's settings "
                          f"(ramu evaluate {run_dir} --force ...), or report it apart")  # fmt: skip
     return lines
@@ -1032,7 +1054,10 @@ def copy_small_files(sweep_dirs: Sequence[Path], out: Path) -> None:
     copies = [(Path(sweep_dirs[0]) / name, out / name) for name in ("study.json", PARTS_FILE)]
     for sweep_dir in sweep_dirs:
         for marker in sorted(Path(sweep_dir).glob(f"runs/*/{DONE_FILE}")):
-            copies += [(marker.parent / name, out / "runs" / marker.parent.name / name) for name in RUN_FILES]
+            extra = [p.relative_to(marker.parent).as_posix() for p in sorted(marker.parent.glob("*/evaluation.*"))
+                     if p.suffix in (".csv", ".json") and ".previous-" not in p.name]  # other evaluations (stress/)
+            copies += [(marker.parent / name, out / "runs" / marker.parent.name / name)
+                       for name in dict.fromkeys([*RUN_FILES, *extra])]  # fmt: skip
     for src, dst in copies:
         if src.is_file() and src.resolve() != dst.resolve():
             dst.parent.mkdir(parents=True, exist_ok=True)
@@ -1085,14 +1110,15 @@ def check_report_out(out: Path, sweep_dirs: Sequence[Path], with_runs: bool, for
 
 
 def report(sweep_dirs: Sequence[Path], out: Path | None = None, with_runs: bool = False,
-           force: bool = False) -> dict:  # fmt: skip
+           force: bool = False, evaluation: str | None = None) -> dict:  # fmt: skip
     """Write the summary (Markdown + CSV) and the figures; returns what was written and skipped.
     ``with_runs``: first copy the runs' small files into ``out`` and report from that copy. ``out`` is
     checked first (check_report_out; ``force`` replaces another study's report, keeping it aside) and
-    held locked while the report writes; report.json there records the studies and sources."""
+    held locked while the report writes; report.json there records the studies and sources.
+    ``evaluation``: report each run's evaluation in that folder of the run instead of the study's."""
     sweep_dirs = [Path(d) for d in sweep_dirs]
     out = Path(out) if out is not None else sweep_dirs[0] / "report"
-    results = load_results(sweep_dirs)
+    results = load_results(sweep_dirs, evaluation)
     if not results:
         stacked = [d for d in sweep_dirs if stack_members(d)]
         if stacked:
@@ -1101,15 +1127,16 @@ def report(sweep_dirs: Sequence[Path], out: Path | None = None, with_runs: bool 
                              f"{stack_members(stacked[0])[0]} evaluates one seed")  # fmt: skip
         raise ValueError(f"no finished run under {', '.join(map(str, sweep_dirs))} (runs/*/{DONE_FILE})")
     task_tests(results)  # one evaluated perturbation per task, before anything is written
-    missing = missing_runs(sweep_dirs)
+    missing = missing_runs(sweep_dirs, evaluation)
     aside = check_report_out(out, sweep_dirs, with_runs, force)
     with rundir.exclusive([out], "ramu report"):
         rundir.keep_previous(aside, utc(time.time()))
         if with_runs:  # runs already under out/runs stay (and are reported too)
             copy_small_files(sweep_dirs, out)
-            results = load_results([out])
+            results = load_results([out], evaluation)
         record = {"studies": study_names(sweep_dirs), "sources": [str(d) for d in sweep_dirs],
-                  "with_runs": with_runs, "runs": len(results), "missing": missing}  # fmt: skip
+                  "with_runs": with_runs, "evaluation": evaluation or EVAL_DIR, "runs": len(results),
+                  "missing": missing}  # fmt: skip
         atomic_text(json.dumps(record, indent=2) + "\n", out / REPORT_FILE)
         rows = summarize(results)
         atomic_text(summary_markdown(rows) + missing_markdown(missing), out / "summary.md")
@@ -1149,13 +1176,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true",
                         help="replace a report of other studies in OUT, keeping its files beside them "
                              "(NAME.previous-UTC)")  # fmt: skip
+    parser.add_argument("--evaluation", default=None, metavar="NAME",
+                        help="report each run's evaluation in its folder NAME (e.g. stress, from scripts/study/finish.py "
+                             "--range) instead of the study's (eval)")  # fmt: skip
     parser.add_argument("--allow-missing", action="store_true",
                         help="exit 0 although some runs of the study failed or are unfinished (they are listed)")
 
 
 def run_command(args: argparse.Namespace) -> int:
     """Handler of ``ramu report``."""
-    result = report(args.sweep_dirs, args.out, with_runs=args.with_runs, force=args.force)
+    result = report(args.sweep_dirs, args.out, with_runs=args.with_runs, force=args.force, evaluation=args.evaluation)
     print(summary_markdown(result["summary"]))
     print(f"{result['runs']} finished runs; written to {result['out']}: summary.md, summary.csv, analysis.md, "
           "analysis.csv, comparison.csv, final_policies.md/.csv, " + ", ".join(result["figures"] or ["no figure"]))  # fmt: skip
