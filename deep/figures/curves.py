@@ -1,8 +1,9 @@
 """Learning curves of single runs: RUN_DIR/training.png (drawn as training goes) and ``ramu plot``.
 
 A curve is the run's episodes.csv: per finished training episode its end step, total reward and total
-cost (an episode cut short by the end of a training command is left out: whole_episodes), drawn raw (thin) and smoothed by a trailing mean over the last ``SMOOTH_EPISODES`` episodes
-(solid), reward on top, cost below with the budget as a dotted line. ``ramu report`` draws the
+cost (an episode cut short by the end of a training command is left out: whole_episodes), drawn raw
+(thin) and smoothed by a trailing mean over the last ``SMOOTH_EPISODES`` episodes (solid), reward on
+top, cost below with the budget as a dotted line. ``ramu report`` draws the
 across-seed learning curves of a sweep's variants (deep/studies/report.py); this module is one run at a time.
 """
 

@@ -151,7 +151,8 @@ class RunResult:
     blocks: tuple[tuple[float, float, float, float], ...] = ()
     crpo_budget: float | None = None
     config: RunConfig | None = None  # config.json (None for hand-written runs without one)
-    # What its study's evaluation perturbed (deep.run.evaluate.test_perturbation; None: the task's test).
+    # What its evaluation perturbed (deep.config.test_perturbation, or evaluation.json for another
+    # evaluation than the study's; None: the task's test).
     perturbation: envs.TestPerturbation | None = None
 
     @property
@@ -510,17 +511,17 @@ def direction_markdown(found: Sequence[Mapping], reading: tuple[str, str] = PRIM
         return ""
     yes = {True: "yes", False: "no"}
     a, b = (READING_NAMES[algo] for algo in reading)
-    norm = "normalized reward" if reading == PRIMARY_READING else f"{a}'s normalized reward (against Safe RL's)"
+    primary = reading == PRIMARY_READING
+    norm = "normalized reward" if primary else f"{a}'s normalized reward (against Safe RL's)"
     lines = [f"| task | (a) % safe of the seed-averaged costs (summary.md), {a} >= {b} | (b) outer cost, {a} <= "
-             f"{b} | (c) {norm} >= "
-             f"{MODERATE_REWARD} | margin > 1 se, (b) in every seed | {'verdict' if reading == PRIMARY_READING else 'reading'} |",
-             "|---|---|---|---|---|---|"]  # fmt: skip
+             f"{b} | (c) {norm} >= {MODERATE_REWARD} | margin > 1 se, (b) in every seed | "
+             f"{'verdict' if primary else 'reading'} |", "|---|---|---|---|---|---|"]  # fmt: skip
     for d in found:
         (ramu, safe), (diff, se), (le, shared) = d["percent_safe"], d["outer_cost"], d["seeds"]
         lines.append(f"| {d['task']} | {yes[d['a']]} ({ramu:.1f} vs {safe:.1f}) | {yes[d['b']]} (Δ {_pm(diff, se)}) | "
                      f"{yes[d['c']]} ({_fmt(d['normalized_reward'], 3)}) | {yes[d['clear']]} ({le} of {shared} seeds) | "
                      f"{d['verdict']} |")  # fmt: skip
-    title = (f"{a} against {b}, read by the robustness study's plan" if reading == PRIMARY_READING else
+    title = (f"{a} against {b}, read by the robustness study's plan" if primary else
              f"Secondary (pre-registered, not part of the verdict): {a} against {b}, by the same criteria")  # fmt: skip
     return (f"\n### {title}\n\n" + "\n".join(lines) +
             "\n\nThe criteria and thresholds were fixed before that study's runs (docs/results.md, \"Analysis "
@@ -858,9 +859,10 @@ def task_tests(results: Iterable[RunResult]) -> dict[str, envs.TestPerturbation]
     return {task: next(iter(tests)) for task, tests in found.items()}
 
 
-def draw_figures(groups: Mapping[Variant, Sequence[RunResult]], out: Path) -> tuple[list[str], list[str]]:
-    """Draw every figure whose data exist; returns (files written, 'figure: why skipped' lines)."""
-    tests = task_tests(r for results in groups.values() for r in results)
+def draw_figures(groups: Mapping[Variant, Sequence[RunResult]], tests: Mapping[str, envs.TestPerturbation],
+                 out: Path) -> tuple[list[str], list[str]]:  # fmt: skip
+    """Draw every figure whose data exist, each task over ``tests[task]`` (task_tests); returns (files
+    written, 'figure: why skipped' lines)."""
     plans = [
         (name, comparison_curves(groups, algos, needed), title, RANGE_LABELS.get(name),
          f"no finished run of {' or '.join(needed)}")
@@ -1126,7 +1128,7 @@ def report(sweep_dirs: Sequence[Path], out: Path | None = None, with_runs: bool 
                              f"ramu plot {stacked[0]} draws its seeds' learning curves, ramu evaluate "
                              f"{stack_members(stacked[0])[0]} evaluates one seed")  # fmt: skip
         raise ValueError(f"no finished run under {', '.join(map(str, sweep_dirs))} (runs/*/{DONE_FILE})")
-    task_tests(results)  # one evaluated perturbation per task, before anything is written
+    tests = task_tests(results)  # one evaluated perturbation per task: refused before anything is written
     missing = missing_runs(sweep_dirs, evaluation)
     aside = check_report_out(out, sweep_dirs, with_runs, force)
     with rundir.exclusive([out], "ramu report"):
@@ -1152,7 +1154,7 @@ def report(sweep_dirs: Sequence[Path], out: Path | None = None, with_runs: bool 
         final = final_policy_rows(results)
         atomic_text(final_policy_markdown(final), out / "final_policies.md")
         atomic_csv(out / "final_policies.csv", FINAL_FIELDS, [_csv_cells(r, FINAL_FIELDS) for r in final])
-        written, skipped = draw_figures(group_variants(results), out)
+        written, skipped = draw_figures(group_variants(results), tests, out)  # the copy's runs are the same
     return {"out": out, "runs": len(results), "summary": rows, "figures": written, "skipped": skipped,
             "missing": missing, "direction": direction}  # fmt: skip
 
