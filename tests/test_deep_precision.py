@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -18,7 +19,7 @@ from test_deep_helpers import ACTION_DIM, OBS_DIM, random_batch, small_hp, small
 from deep.agent import mpo
 from deep.agent.adversary import Adversary, adversary_losses
 from deep.agent.learner import Learner
-from deep.agent.networks import TANH_CLAMP, Critics, tanh
+from deep.agent.networks import TANH_CLAMP, TANH_P, TANH_Q, Critics, tanh
 from deep.agent.update import critic_targets, estep_values, losses, normalize, sample_noise, target_spec
 from deep.config import Hyperparameters
 from deep.run.train import RunConfig, train
@@ -161,6 +162,22 @@ def test_compiled_float32_tanh_is_within_four_ulps_of_tanh_with_its_derivative()
     got.sum().backward()
     assert torch.isfinite(x.grad).all() and (x.grad.double() - (1 - exact**2)).abs().max() < 1e-6
     assert torch.equal(tanh(x.detach()), torch.tanh(x.detach()))  # eager float32: torch's own
+
+
+def test_the_rational_tanh_coefficients_are_the_fit_that_scripts_fit_tanh_makes():
+    """TANH_P and TANH_Q are what scripts/fit_tanh.py's fit of tanh's relative error returns (so the
+    constants can be re-derived, not only trusted), and its float32 error is within 3.1 ulps."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "fit_tanh.py"
+    spec = importlib.util.spec_from_file_location("fit_tanh", path)
+    fit_tanh = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fit_tanh)
+    p, q = fit_tanh.fit()
+    np.testing.assert_allclose(p, TANH_P, rtol=1e-9)
+    np.testing.assert_allclose(q, TANH_Q, rtol=1e-9)
+    assert fit_tanh.CLAMP == TANH_CLAMP and fit_tanh.max_ulps(p, q) <= 3.1
 
 
 def test_bf16_keeps_float32_masters_and_float32_outputs():

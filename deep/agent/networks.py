@@ -129,8 +129,8 @@ def mlp_forward(
     return linear(b_out, h, w_out).float()
 
 
-# tanh x = x P(x^2) / Q(x^2) on |x| <= TANH_CLAMP (a rational fit of the relative error, 4 + 4 terms;
-# benchmarks/README.md): within 3.1 float32 ulps of tanh everywhere once |x| is clamped, since float32
+# tanh x = x P(x^2) / Q(x^2) on |x| <= TANH_CLAMP (a rational fit of the relative error, degree 4 over 4 in x^2,
+# made by scripts/fit_tanh.py; benchmarks/README.md): within 3.1 float32 ulps of tanh everywhere once |x| is clamped, since float32
 # tanh rounds to within 3 ulps of 1 beyond the clamp. Coefficients from the lowest power up.
 TANH_P = (0.9999999976285247, 0.13460606730275892, 0.003591031357015731, 2.223161843467134e-05, 1.5745733502848916e-08)
 TANH_Q = (1.0, 0.46793936401663777, 0.0262375490027031, 0.00034437336753139814, 8.722052039263526e-07)
