@@ -162,7 +162,7 @@ def main() -> None:
     parser.add_argument("--fidelity", nargs="+", default=["paper"], choices=FIDELITIES, help="learner modes")
     parser.add_argument("--hidden", type=int, default=Hyperparameters.hidden, help="network width (256)")
     parser.add_argument("--floor", action="store_true",
-                        help="also print each update's time as a fraction of its matmul floor (FLOPs / bmm speed)")  # fmt: skip
+                        help="also print each update's time as a fraction of its matmul floor (FLOPs / bmm speed, the speed measured after each repeat)")  # fmt: skip
     parser.add_argument("--quick", action="store_true", help="tiny networks (for the test of this script)")
     args = parser.parse_args()
     keep_freed_memory()
@@ -184,11 +184,16 @@ def main() -> None:
         *learners[name], warmup = make_learner(algo, args.device, compiled, hp, *dims, members=k)
         print(f"{name}: warm-up (3 updates{', compile included' if compiled else ''}) {warmup:.1f} s", flush=True)
     results: dict[str, list[float]] = {f"{name} updates/s": [] for name in learners}
+    shapes = Hyperparameters(**small)
+    speeds: dict[str, list[float]] = {p: [] for p in args.precision}  # the floor's matmul speed, per repeat
     for r in range(args.repeats):
         for name, (learner, buffers) in learners.items():  # interleaved: one measurement of each per repeat
             value, faults = updates_per_second(learner, buffers, args.updates)
             results[f"{name} updates/s"].append(value)
             print(f"repeat {r}: {name:42s} {value:8.2f} updates/s ({faults:.0f} page faults per update)", flush=True)
+        if args.floor:
+            for p in args.precision:
+                speeds[p].append(gemm_flops_per_second(p, args.device, shapes))
         if args.steps:
             for k in args.members:
                 collect, bare = collection_steps_per_second(args.task, args.steps, k)
@@ -197,22 +202,25 @@ def main() -> None:
                 results.setdefault("bare env steps/s", []).append(bare)
                 print(f"repeat {r}: {label} {collect:8.0f} on {args.task} (bare env {bare:.0f} steps/s)", flush=True)
     if args.floor:  # the eager learner of each name carries the same products as its compiled twin
-        shapes = Hyperparameters(**small)
-        speed = {p: gemm_flops_per_second(p, args.device, shapes) for p in args.precision}
         rows, width = floor_bmm_shape(shapes)
-        for p, flops in speed.items():
-            print(f"matmul speed {p}: {flops / 1e9:.1f} GFLOP/s ((4, {rows}, {width}) x (4, {width}, {width}) bmm, "
-                  "best of 20)")  # fmt: skip
+        for p, flops in speeds.items():
+            print(f"matmul speed {p}: {statistics.median(flops) / 1e9:.1f} GFLOP/s, median of the repeats "
+                  f"[{min(flops) / 1e9:.1f}, {max(flops) / 1e9:.1f}] ((4, {rows}, {width}) x (4, {width}, {width}) "
+                  "bmm, best of 20 after each repeat)")  # fmt: skip
         counted = {}
         for name, (learner, _) in learners.items():
             eager = name.replace(" compiled", "")
             if eager not in counted:
                 counted[eager] = update_matmul_flops(*learners[eager])
             precision = name.split()[1]
-            floor = counted[eager] / speed[precision]  # seconds per update of the K-stack
+            # Each repeat's update time against the floor measured right after it, so that the ratio
+            # follows the machine's speed as it moves within the run.
+            floors = [counted[eager] / speed for speed in speeds[precision]]  # seconds per update of the K-stack
+            ratios = [floor * value / learner.k for floor, value in zip(floors, results[f"{name} updates/s"])]
             actual = learner.k / statistics.median(results[f"{name} updates/s"])
-            print(f"floor {name}: {counted[eager] / 1e9:.2f} GFLOP per update -> {floor * 1e3:.1f} ms at {precision} "
-                  f"matmul speed; the update takes {actual * 1e3:.1f} ms = {floor / actual:.0%} of it at the floor")  # fmt: skip
+            print(f"floor {name}: {counted[eager] / 1e9:.2f} GFLOP per update -> {statistics.median(floors) * 1e3:.1f} "
+                  f"ms at {precision} matmul speed; the update takes {actual * 1e3:.1f} ms; floor / time "
+                  f"{statistics.median(ratios):.0%}, median of the repeats [{min(ratios):.0%}, {max(ratios):.0%}]")  # fmt: skip
     print("summary (median [min, max]):")
     for name, values in results.items():
         print(f"  {name:46s} {statistics.median(values):9.2f}  [{min(values):.2f}, {max(values):.2f}]")

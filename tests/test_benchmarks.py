@@ -24,7 +24,8 @@ ROOT = Path(__file__).resolve().parents[1]
                          "--precision", "fp32", "--quick"], ["K = 2 stacked", "2 single runs in sequence", "RSS"]),
         ("learner.py", ["--repeats", "1", "--updates", "2", "--steps", "100", "--floor", "--quick"], ["ramu fp32 pessimistic updates/s", "ramu bf16 pessimistic updates/s", "collect steps/s", "floor ramu fp32 pessimistic:"]),
         ("profile_update.py", ["--quick"], ["ms per update:", "aten::bmm", "Self CPU time total"]),
-        ("profile_update.py", ["--quick", "--elementwise"], ["torch.tanh", "networks.tanh", "compiled"]),
+        ("profile_update.py", ["--quick", "--elementwise"], ["torch.tanh", "networks.tanh", "compiled", "layer + output, affine", "numpy expm1"]),
+        ("profile_update.py", ["--quick", "--shapes"], ["aten::bmm", "per update  inputs [[", "matrix products:"]),
         ("placement.py", ["--runs", "2", "--updates", "10", "--small", "--only", "stacked"],  # the rule: test_sweep.py
          ["N = 2: stacked", "placement: 1 process(es)", "up to 2 seed(s)"]),
         ("gpu_check.py", ["--device", "cpu", "--quick"], ["parity fp32: PASS", "parity bf16: PASS", "no host sync per update: n/a on cpu",

@@ -19,7 +19,7 @@ from test_deep_helpers import ACTION_DIM, OBS_DIM, random_batch, small_hp, small
 from deep.agent import mpo
 from deep.agent.adversary import Adversary, adversary_losses
 from deep.agent.learner import Learner
-from deep.agent.networks import TANH_CLAMP, TANH_P, TANH_Q, Critics, tanh
+from deep.agent.networks import NUMPY_SIMD, TANH_CLAMP, TANH_P, TANH_Q, Critics, elu, numpy_route, tanh
 from deep.agent.update import critic_targets, estep_values, losses, normalize, sample_noise, target_spec
 from deep.config import Hyperparameters
 from deep.run.train import RunConfig, train
@@ -140,7 +140,7 @@ def test_bf16_tanh_routes():
     xb = x.bfloat16()
     assert torch.equal(tanh(xb), torch.tanh(xb.float()).bfloat16())
     assert tanh(xb).dtype == torch.bfloat16
-    assert torch.equal(tanh(x), torch.tanh(x))  # float32 is untouched
+    assert torch.equal(tanh(x), torch.from_numpy(np.tanh(x.numpy())) if NUMPY_SIMD["tanh"] else torch.tanh(x))
 
     compiled = torch.compile(tanh, dynamic=False)
     got = compiled(xb).double()
@@ -161,7 +161,59 @@ def test_compiled_float32_tanh_is_within_four_ulps_of_tanh_with_its_derivative()
     assert ((got.detach().double() - exact).abs() <= 4 * ulp).all()
     got.sum().backward()
     assert torch.isfinite(x.grad).all() and (x.grad.double() - (1 - exact**2)).abs().max() < 1e-6
-    assert torch.equal(tanh(x.detach()), torch.tanh(x.detach()))  # eager float32: torch's own
+    assert torch.equal(tanh(x.detach().requires_grad_(True)), torch.tanh(x.detach()))  # eager with autograd: torch's
+
+
+def float32_ulps(got: torch.Tensor, exact: torch.Tensor) -> torch.Tensor:
+    """|got - exact| in float32 ulps of exact (exact float64, rounded to float32 for its spacing)."""
+    spacing = np.spacing(np.abs(exact.float().numpy())).astype(np.float64)
+    return (got.double() - exact).abs() / torch.from_numpy(spacing)
+
+
+def test_eager_float32_activations_without_autograd_take_numpy_within_three_ulps():
+    """Eager float32 tanh and ELU of a tensor that needs no gradient run in NumPy (``numpy_route``)
+    where its loops are vectorized (``NUMPY_SIMD``): tanh within 1.5 float32 ulps of the float64 tanh
+    and ELU within 2.5 of the float64 ELU (NumPy's SIMD loops measured 1.36 and 2.31 on EPYC4) over
+    [-20, 20] and down to 1e-30, the input untouched; with autograd, the same values (to those ulps)
+    with torch's gradient; inside vmap, torch's own."""
+    x = torch.cat([torch.linspace(-20, 20, 400_001), torch.logspace(-30, 1.3, 20_000), -torch.logspace(-30, 1.3, 20_000),
+                   torch.tensor([0.0, -0.0, 1e4, -1e4])])  # fmt: skip
+    kept = x.clone()
+    assert numpy_route(x) and not numpy_route(x.clone().requires_grad_(True))
+    exact_tanh, exact_elu = torch.tanh(x.double()), torch.where(x > 0, x.double(), torch.expm1(x.double()))
+    got_tanh, got_elu = tanh(x), elu(x)
+    assert torch.equal(x, kept)
+    numpy_elu = np.maximum(x.numpy(), 0) + np.expm1(np.minimum(x.numpy(), 0))
+    assert torch.equal(got_tanh, torch.from_numpy(np.tanh(x.numpy())) if NUMPY_SIMD["tanh"] else torch.tanh(x))
+    assert torch.equal(got_elu, torch.from_numpy(numpy_elu) if NUMPY_SIMD["expm1"] else F.elu(x))
+    assert float32_ulps(got_tanh, exact_tanh).max() <= 1.5 and float32_ulps(got_elu, exact_elu).max() <= 2.5
+    assert torch.equal(got_elu[x > 0], x[x > 0])  # exactly x on the positive side
+
+    with_grad = x.clone().requires_grad_(True)
+    (tanh(with_grad).sum() + elu(with_grad).sum()).backward()
+    torch.testing.assert_close(with_grad.grad.double(), (1 - exact_tanh**2) + torch.where(x > 0, 1.0, torch.exp(x.double())))
+    rows = x[:440_000].view(4, -1)
+    routes = []
+    batched = torch.func.vmap(lambda v: routes.append(numpy_route(v)) or tanh(v))(rows)
+    assert routes == [False] and torch.equal(batched, torch.tanh(rows))
+
+
+def test_numpy_simd_reads_numpys_dispatch_of_each_loop():
+    """NUMPY_SIMD follows NumPy's own dispatch: with its AVX-512 targets disabled (as on an AVX2-only
+    CPU), expm1's float32 loop is its scalar baseline and tanh's is vectorized where NumPy has an AVX2
+    loop for it on this CPU."""
+    import os
+    import subprocess
+    import sys
+
+    from numpy.lib.introspect import opt_func_info
+
+    probe = "from deep.agent.networks import NUMPY_SIMD; print(NUMPY_SIMD['tanh'], NUMPY_SIMD['expm1'])"
+    avx512 = "AVX512F AVX512CD AVX512_SKX AVX512_CLX AVX512_CNL AVX512_ICL AVX512_SPR X86_V4"
+    env = {**os.environ, "NPY_DISABLE_CPU_FEATURES": avx512}
+    out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True)
+    avx2_tanh = "X86_V3" in opt_func_info(func_name="^tanh$", signature="float32")["tanh"]["ff"]["available"]
+    assert out.stdout.split() == [str(avx2_tanh), "False"]
 
 
 def test_the_rational_tanh_coefficients_are_the_fit_that_scripts_fit_tanh_makes():

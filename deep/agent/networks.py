@@ -1,7 +1,7 @@
 """Networks: ensemble MLPs for the twin critics and the diagonal Gaussian policy (docs/deep.md, *The algorithm as implemented*).
 
 Every network is an *ensemble* MLP: its parameters carry a leading member axis E, and one batched
-matmul (``torch.baddbmm``) evaluates all members at once. The critic of the constrained learner is a
+product per layer (``affine``) evaluates all members at once. The critic of the constrained learner is a
 single ensemble of 4 members (reward twin 0, reward twin 1, cost twin 0, cost twin 1), so one pass
 serves both objectives and both twins; the policy is an ensemble of 1. Stacking several seeds later
 means growing E, not a second code path.
@@ -115,18 +115,41 @@ def mlp_forward(
     members = w0.dim() == 3
     if members and x.dim() == 2:  # the same rows for every member (e.g. critic inputs)
         x = x.expand(w0.shape[0], -1, -1)
-    linear = torch.baddbmm if members else torch.addmm
+    width = (w0.shape[-1],)
     if rows is None:
-        h = linear(b0, x, w0)
+        h = F.layer_norm(affine(x, w0, b0), width, eps=params.norm_eps)
     else:
         split, shared = x.shape[-1], x.shape[-2]
         per_row = torch.matmul(rows.unflatten(-2, (-1, shared)), w0[..., split:, :].unsqueeze(-3))  # (.., R/R0, R0, H)
-        h = (per_row + linear(b0, x, w0[..., :split, :]).unsqueeze(-3)).flatten(-3, -2)
-    h = F.layer_norm(h, (w0.shape[-1],), eps=params.norm_eps)
+        # normalised before the flatten: the same rows (eager: the same bits), and Inductor's kernel for
+        # the E-step's first layer runs ~13% faster (benchmarks/README.md)
+        h = F.layer_norm(per_row + affine(x, w0[..., :split, :], b0).unsqueeze(-3), width, eps=params.norm_eps)
+        h = h.flatten(-3, -2)
     h = tanh(torch.addcmul(params.norm_bias, h, params.norm_weight))
     for w, b in hidden:
-        h = F.elu(linear(b, h, w))
-    return linear(b_out, h, w_out).float()
+        h = elu(affine(h, w, b))
+    return affine(h, w_out, b_out).float()
+
+
+def affine(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """x w + b: ensemble tensors x (E, R, in), w (E, in, out), b (E, 1, out) -> (E, R, out), or
+    single-network x (R, in), w (in, out), b (1, out) -> (R, out) (``addmm``).
+
+    One output (the critics' last layer) is a dot product per row, sum_i x_i w_i + b: a batched matmul
+    with one column runs at a small fraction of its speed on the CPU (the E-step's (4, 5120, 64) x
+    (4, 64, 1) took 1.6 ms, half of a 64-wide hidden layer; benchmarks/README.md), and under
+    ``torch.compile`` the product fuses into the kernel of the activation before it. Under
+    ``torch.compile`` on the CPU the bias is added after a plain ``bmm``, so that it fuses into the
+    next elementwise kernel instead of being broadcast into the output before the product. Each form
+    rounds differently from ``baddbmm`` by float32 ulps.
+    """
+    if w.dim() == 2:
+        return torch.addmm(b, x, w)
+    if w.shape[-1] == 1:
+        return (x * w.mT).sum(dim=-1, keepdim=True) + b
+    if x.device.type == "cpu" and torch.compiler.is_compiling():
+        return torch.bmm(x, w) + b
+    return torch.baddbmm(b, x, w)
 
 
 # tanh x = x P(x^2) / Q(x^2) on |x| <= TANH_CLAMP (a rational fit of the relative error, degree 4 over 4 in x^2,
@@ -138,9 +161,9 @@ TANH_CLAMP = 7.90531110763549805
 
 
 def tanh(x: torch.Tensor) -> torch.Tensor:
-    """tanh(x), with faster routes on the CPU. Eager: torch.tanh in float32; bf16 is computed in
-    float32 and rounded once (torch's bf16 tanh runs ~5x slower than its float32 one, 4.5 vs 0.9 ms on
-    5.2M values, benchmarks/README.md). Under ``torch.compile``, where Inductor's tanh runs ~4x slower
+    """tanh(x), with faster routes on the CPU. Eager float32: NumPy's tanh on the ``numpy_route``
+    (no autograd), else torch.tanh; eager bf16 is computed in float32 and rounded once (torch's bf16
+    tanh runs ~5x slower than its float32 one, 4.5 vs 0.9 ms on 5.2M values, benchmarks/README.md). Under ``torch.compile``, where Inductor's tanh runs ~4x slower
     than an exp on the same values (benchmarks/README.md): float32 takes ``tanh_rational`` (within
     3.1 float32 ulps of tanh, tests/test_deep_precision.py); bf16 takes tanh x = 1 - 2 / (1 + exp(2x)),
     whose absolute error, <= 2e-7, is far below bf16's resolution. Any dtype on CUDA takes torch.tanh.
@@ -154,7 +177,56 @@ def tanh(x: torch.Tensor) -> torch.Tensor:
             return 1.0 - 2.0 / (1.0 + torch.exp(2.0 * x))
     if x.dtype == torch.bfloat16:
         return torch.tanh(x.float()).to(x.dtype)
+    if NUMPY_SIMD["tanh"] and numpy_route(x):
+        out = torch.empty_like(x)
+        np.tanh(x.numpy(), out=out.numpy())
+        return out
     return torch.tanh(x)
+
+
+def elu(x: torch.Tensor) -> torch.Tensor:
+    """ELU(x) = x for x > 0, expm1(x) otherwise (``F.elu``); on the ``numpy_route``, where NumPy's
+    float32 expm1 is vectorized, as max(x, 0) + expm1(min(x, 0)) in NumPy (one of the two terms is
+    exactly 0)."""
+    if not (NUMPY_SIMD["expm1"] and numpy_route(x)):
+        return F.elu(x)
+    out = torch.empty_like(x)
+    a, o = x.numpy(), out.numpy()
+    np.minimum(a, 0.0, out=o)
+    np.expm1(o, out=o)
+    o += np.maximum(a, 0.0)
+    return out
+
+
+def numpy_simd(function: str) -> bool:
+    """Whether NumPy's float32 loop of the ufunc ``function`` runs a SIMD target on this CPU, not its
+    baseline (NumPy >= 2's dispatch table; False where NumPy cannot say)."""
+    try:
+        from numpy.lib.introspect import opt_func_info
+    except ImportError:
+        return False
+    loops = opt_func_info(func_name=f"^{function}$", signature="float32").get(function, {})
+    return bool(loops) and all(not loop["current"].startswith("baseline") for loop in loops.values())
+
+
+# Where tanh and elu may take NumPy (``numpy_route``): its float32 tanh is vectorized from AVX2 up, its
+# expm1 only with AVX-512 (with AVX2 alone it is scalar, ~10x slower than torch's ELU).
+NUMPY_SIMD = {function: numpy_simd(function) for function in ("tanh", "expm1")}
+
+
+def numpy_route(x: torch.Tensor) -> bool:
+    """Whether ``tanh`` and ``elu`` of ``x`` may run in NumPy (where ``NUMPY_SIMD`` says its loop is
+    vectorized): eager float32 on the CPU, outside autograd (``x`` needs no gradient: the E-step's
+    and the targets' passes), not traced by ``torch.compile`` nor wrapped by ``torch.func`` (a stacked
+    learner's vmap), contiguous. torch's CPU tanh runs 2-7x slower than NumPy's vectorized loop on
+    the project's machines and its ELU ~3x slower than NumPy's expm1 with AVX-512 (on 1.3M float32
+    values, EPYC4: tanh 4.1 vs 0.57 ms, ELU 3.2 vs expm1 0.56; benchmarks/README.md), and NumPy's are
+    as accurate as a float32 function needs: within 1.4 ulps of the float64 tanh and 2.4 of expm1
+    (tests/test_deep_precision.py). The actor's ``numpy_forward`` uses the same NumPy tanh."""
+    return (
+        x.device.type == "cpu" and x.dtype == torch.float32 and not x.requires_grad and x.is_contiguous()
+        and not torch.compiler.is_compiling() and not torch._C._functorch.is_functorch_wrapped_tensor(x)
+    )  # fmt: skip
 
 
 def tanh_rational(x: torch.Tensor) -> torch.Tensor:
