@@ -61,7 +61,7 @@ def profile_update(hp: Hyperparameters, compile: bool, rows: int, timed: int, pr
 
 
 def elementwise(shape: tuple[int, ...]) -> None:
-    from deep.agent.networks import affine, elu, tanh  # here, so that --shapes runs on older trees too
+    from deep.agent.networks import affine, tanh  # here, so that --shapes runs on older trees too
 
     x = torch.randn(*shape) * 2
     scale, shift = torch.randn(1, 1, shape[-1]), torch.randn(1, 1, shape[-1])
@@ -75,10 +75,9 @@ def elementwise(shape: tuple[int, ...]) -> None:
         "networks.tanh": tanh,
         "LayerNorm + affine": lambda x: torch.addcmul(shift, F.layer_norm(x, width), scale),
         "ELU": F.elu,
-        "networks.elu": elu,
         "copy": lambda x: x * 1.0,
         "layer + output, baddbmm": lambda x: torch.baddbmm(b_out, F.elu(torch.baddbmm(b, x, w)), w_out),
-        "layer + output, affine": lambda x: affine(elu(affine(x, w, b)), w_out, b_out),
+        "layer + output, affine": lambda x: affine(F.elu(affine(x, w, b)), w_out, b_out),
     }
     for name, f in cases.items():
         compiled = torch.compile(f)

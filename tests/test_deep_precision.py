@@ -19,7 +19,7 @@ from test_deep_helpers import ACTION_DIM, OBS_DIM, random_batch, small_hp, small
 from deep.agent import mpo
 from deep.agent.adversary import Adversary, adversary_losses
 from deep.agent.learner import Learner
-from deep.agent.networks import NUMPY_SIMD, TANH_CLAMP, TANH_P, TANH_Q, Critics, elu, numpy_route, tanh
+from deep.agent.networks import NUMPY_TANH, TANH_CLAMP, TANH_P, TANH_Q, Critics, numpy_route, tanh
 from deep.agent.update import critic_targets, estep_values, losses, normalize, sample_noise, target_spec
 from deep.config import Hyperparameters
 from deep.run.train import RunConfig, train
@@ -140,7 +140,7 @@ def test_bf16_tanh_routes():
     xb = x.bfloat16()
     assert torch.equal(tanh(xb), torch.tanh(xb.float()).bfloat16())
     assert tanh(xb).dtype == torch.bfloat16
-    assert torch.equal(tanh(x), torch.from_numpy(np.tanh(x.numpy())) if NUMPY_SIMD["tanh"] else torch.tanh(x))
+    assert torch.equal(tanh(x), torch.from_numpy(np.tanh(x.numpy())) if NUMPY_TANH else torch.tanh(x))
 
     compiled = torch.compile(tanh, dynamic=False)
     got = compiled(xb).double()
@@ -170,50 +170,53 @@ def float32_ulps(got: torch.Tensor, exact: torch.Tensor) -> torch.Tensor:
     return (got.double() - exact).abs() / torch.from_numpy(spacing)
 
 
-def test_eager_float32_activations_without_autograd_take_numpy_within_three_ulps():
-    """Eager float32 tanh and ELU of a tensor that needs no gradient run in NumPy (``numpy_route``)
-    where its loops are vectorized (``NUMPY_SIMD``): tanh within 1.5 float32 ulps of the float64 tanh
-    and ELU within 2.5 of the float64 ELU (NumPy's SIMD loops measured 1.36 and 2.31 on EPYC4) over
-    [-20, 20] and down to 1e-30, the input untouched; with autograd, the same values (to those ulps)
-    with torch's gradient; inside vmap, torch's own."""
+def test_eager_float32_tanh_without_autograd_takes_numpy_within_one_and_a_half_ulps():
+    """Eager float32 tanh of a tensor that needs no gradient runs in NumPy (``numpy_route``) where its
+    loop is vectorized (``NUMPY_TANH``): within 1.5 float32 ulps of the float64 tanh (measured 1.36 on
+    EPYC4) over [-20, 20] and down to 1e-30, the input untouched; with autograd, torch's tanh and its
+    gradient; inside vmap, torch's own."""
     x = torch.cat([torch.linspace(-20, 20, 400_001), torch.logspace(-30, 1.3, 20_000), -torch.logspace(-30, 1.3, 20_000),
                    torch.tensor([0.0, -0.0, 1e4, -1e4])])  # fmt: skip
     kept = x.clone()
     assert numpy_route(x) and not numpy_route(x.clone().requires_grad_(True))
-    exact_tanh, exact_elu = torch.tanh(x.double()), torch.where(x > 0, x.double(), torch.expm1(x.double()))
-    got_tanh, got_elu = tanh(x), elu(x)
+    exact = torch.tanh(x.double())
+    got = tanh(x)
     assert torch.equal(x, kept)
-    numpy_elu = np.maximum(x.numpy(), 0) + np.expm1(np.minimum(x.numpy(), 0))
-    assert torch.equal(got_tanh, torch.from_numpy(np.tanh(x.numpy())) if NUMPY_SIMD["tanh"] else torch.tanh(x))
-    assert torch.equal(got_elu, torch.from_numpy(numpy_elu) if NUMPY_SIMD["expm1"] else F.elu(x))
-    assert float32_ulps(got_tanh, exact_tanh).max() <= 1.5 and float32_ulps(got_elu, exact_elu).max() <= 2.5
-    assert torch.equal(got_elu[x > 0], x[x > 0])  # exactly x on the positive side
+    assert torch.equal(got, torch.from_numpy(np.tanh(x.numpy())) if NUMPY_TANH else torch.tanh(x))
+    assert float32_ulps(got, exact).max() <= 1.5
 
     with_grad = x.clone().requires_grad_(True)
-    (tanh(with_grad).sum() + elu(with_grad).sum()).backward()
-    torch.testing.assert_close(with_grad.grad.double(), (1 - exact_tanh**2) + torch.where(x > 0, 1.0, torch.exp(x.double())))
+    out = tanh(with_grad)
+    out.sum().backward()
+    assert torch.equal(out.detach(), torch.tanh(x))
+    torch.testing.assert_close(with_grad.grad.double(), 1 - exact**2)
     rows = x[:440_000].view(4, -1)
     routes = []
     batched = torch.func.vmap(lambda v: routes.append(numpy_route(v)) or tanh(v))(rows)
     assert routes == [False] and torch.equal(batched, torch.tanh(rows))
 
 
-def test_numpy_simd_reads_numpys_dispatch_of_each_loop():
-    """NUMPY_SIMD follows NumPy's own dispatch: with its AVX-512 targets disabled (as on an AVX2-only
-    CPU), expm1's float32 loop is its scalar baseline and tanh's is vectorized where NumPy has an AVX2
-    loop for it on this CPU."""
+def test_numpy_tanh_follows_numpys_dispatch():
+    """NUMPY_TANH reads NumPy's own dispatch table: with NumPy's AVX-512 targets disabled (as on an
+    AVX2-only CPU) its float32 tanh is still vectorized where NumPy has an AVX2 loop for this CPU;
+    with AVX2 disabled as well it is the scalar baseline and the route is off."""
     import os
     import subprocess
     import sys
 
     from numpy.lib.introspect import opt_func_info
 
-    probe = "from deep.agent.networks import NUMPY_SIMD; print(NUMPY_SIMD['tanh'], NUMPY_SIMD['expm1'])"
+    def numpy_tanh(disabled: str) -> str:
+        probe = "from deep.agent.networks import NUMPY_TANH; print(NUMPY_TANH)"
+        env = {**os.environ, "NPY_DISABLE_CPU_FEATURES": disabled}
+        return subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True,
+                              check=True).stdout.strip()  # fmt: skip
+
     avx512 = "AVX512F AVX512CD AVX512_SKX AVX512_CLX AVX512_CNL AVX512_ICL AVX512_SPR X86_V4"
-    env = {**os.environ, "NPY_DISABLE_CPU_FEATURES": avx512}
-    out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True)
-    avx2_tanh = "X86_V3" in opt_func_info(func_name="^tanh$", signature="float32")["tanh"]["ff"]["available"]
-    assert out.stdout.split() == [str(avx2_tanh), "False"]
+    avx2 = "AVX2 FMA3 X86_V3"
+    avx2_loop = "X86_V3" in opt_func_info(func_name="^tanh$", signature="float32")["tanh"]["ff"]["available"]
+    assert numpy_tanh(avx512) == str(avx2_loop)
+    assert numpy_tanh(f"{avx512} {avx2}") == "False"
 
 
 def test_the_rational_tanh_coefficients_are_the_fit_that_scripts_fit_tanh_makes():

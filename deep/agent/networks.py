@@ -127,7 +127,7 @@ def mlp_forward(
         h = h.flatten(-3, -2)
     h = tanh(torch.addcmul(params.norm_bias, h, params.norm_weight))
     for w, b in hidden:
-        h = elu(affine(h, w, b))
+        h = F.elu(affine(h, w, b))
     return affine(h, w_out, b_out).float()
 
 
@@ -163,8 +163,8 @@ TANH_CLAMP = 7.90531110763549805
 def tanh(x: torch.Tensor) -> torch.Tensor:
     """tanh(x), with faster routes on the CPU. Eager float32: NumPy's tanh on the ``numpy_route``
     (no autograd), else torch.tanh; eager bf16 is computed in float32 and rounded once (torch's bf16
-    tanh runs ~5x slower than its float32 one, 4.5 vs 0.9 ms on 5.2M values, benchmarks/README.md). Under ``torch.compile``, where Inductor's tanh runs ~4x slower
-    than an exp on the same values (benchmarks/README.md): float32 takes ``tanh_rational`` (within
+    tanh runs ~5x slower than its float32 one, 4.5 vs 0.9 ms on 5.2M values, benchmarks/README.md).
+    Under ``torch.compile``, where Inductor's tanh runs ~4x slower than an exp on the same values (benchmarks/README.md): float32 takes ``tanh_rational`` (within
     3.1 float32 ulps of tanh, tests/test_deep_precision.py); bf16 takes tanh x = 1 - 2 / (1 + exp(2x)),
     whose absolute error, <= 2e-7, is far below bf16's resolution. Any dtype on CUDA takes torch.tanh.
     """
@@ -177,25 +177,11 @@ def tanh(x: torch.Tensor) -> torch.Tensor:
             return 1.0 - 2.0 / (1.0 + torch.exp(2.0 * x))
     if x.dtype == torch.bfloat16:
         return torch.tanh(x.float()).to(x.dtype)
-    if NUMPY_SIMD["tanh"] and numpy_route(x):
+    if NUMPY_TANH and numpy_route(x):
         out = torch.empty_like(x)
         np.tanh(x.numpy(), out=out.numpy())
         return out
     return torch.tanh(x)
-
-
-def elu(x: torch.Tensor) -> torch.Tensor:
-    """ELU(x) = x for x > 0, expm1(x) otherwise (``F.elu``); on the ``numpy_route``, where NumPy's
-    float32 expm1 is vectorized, as max(x, 0) + expm1(min(x, 0)) in NumPy (one of the two terms is
-    exactly 0)."""
-    if not (NUMPY_SIMD["expm1"] and numpy_route(x)):
-        return F.elu(x)
-    out = torch.empty_like(x)
-    a, o = x.numpy(), out.numpy()
-    np.minimum(a, 0.0, out=o)
-    np.expm1(o, out=o)
-    o += np.maximum(a, 0.0)
-    return out
 
 
 def numpy_simd(function: str) -> bool:
@@ -209,20 +195,18 @@ def numpy_simd(function: str) -> bool:
     return bool(loops) and all(not loop["current"].startswith("baseline") for loop in loops.values())
 
 
-# Where tanh and elu may take NumPy (``numpy_route``): its float32 tanh is vectorized from AVX2 up, its
-# expm1 only with AVX-512 (with AVX2 alone it is scalar, ~10x slower than torch's ELU).
-NUMPY_SIMD = {function: numpy_simd(function) for function in ("tanh", "expm1")}
+# Whether tanh may take NumPy (``numpy_route``): NumPy's float32 tanh is vectorized from AVX2 up.
+NUMPY_TANH = numpy_simd("tanh")
 
 
 def numpy_route(x: torch.Tensor) -> bool:
-    """Whether ``tanh`` and ``elu`` of ``x`` may run in NumPy (where ``NUMPY_SIMD`` says its loop is
-    vectorized): eager float32 on the CPU, outside autograd (``x`` needs no gradient: the E-step's
-    and the targets' passes), not traced by ``torch.compile`` nor wrapped by ``torch.func`` (a stacked
-    learner's vmap), contiguous. torch's CPU tanh runs 2-7x slower than NumPy's vectorized loop on
-    the project's machines and its ELU ~3x slower than NumPy's expm1 with AVX-512 (on 1.3M float32
-    values, EPYC4: tanh 4.1 vs 0.57 ms, ELU 3.2 vs expm1 0.56; benchmarks/README.md), and NumPy's are
-    as accurate as a float32 function needs: within 1.4 ulps of the float64 tanh and 2.4 of expm1
-    (tests/test_deep_precision.py). The actor's ``numpy_forward`` uses the same NumPy tanh."""
+    """Whether ``tanh`` of ``x`` may run in NumPy (where ``NUMPY_TANH`` says its loop is vectorized):
+    eager float32 on the CPU, outside autograd (``x`` needs no gradient: the E-step's and the
+    targets' passes), not traced by ``torch.compile`` nor wrapped by ``torch.func`` (a stacked
+    learner's vmap), contiguous. torch's CPU tanh runs ~7x slower than NumPy's vectorized loop on
+    EPYC4 (1.3M float32 values: 3.8 vs 0.53 ms, benchmarks/README.md), faster than torch's even on two
+    threads, and NumPy's is within 1.4 ulps of the float64 tanh (tests/test_deep_precision.py). The
+    actor's ``numpy_forward`` uses the same NumPy tanh."""
     return (
         x.device.type == "cpu" and x.dtype == torch.float32 and not x.requires_grad and x.is_contiguous()
         and not torch.compiler.is_compiling() and not torch._C._functorch.is_functorch_wrapped_tensor(x)
