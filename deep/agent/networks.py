@@ -164,9 +164,10 @@ def tanh(x: torch.Tensor) -> torch.Tensor:
     """tanh(x), with faster routes on the CPU. Eager float32: NumPy's tanh on the ``numpy_route``
     (no autograd), else torch.tanh; eager bf16 is computed in float32 and rounded once (torch's bf16
     tanh runs ~5x slower than its float32 one, 4.5 vs 0.9 ms on 5.2M values, benchmarks/README.md).
-    Under ``torch.compile``, where Inductor's tanh runs ~4x slower than an exp on the same values (benchmarks/README.md): float32 takes ``tanh_rational`` (within
-    3.1 float32 ulps of tanh, tests/test_deep_precision.py); bf16 takes tanh x = 1 - 2 / (1 + exp(2x)),
-    whose absolute error, <= 2e-7, is far below bf16's resolution. Any dtype on CUDA takes torch.tanh.
+    Under ``torch.compile``, where Inductor's tanh runs ~4x slower than an exp on the same values
+    (benchmarks/README.md): float32 takes ``tanh_rational`` (within 3.1 float32 ulps of tanh,
+    tests/test_deep_precision.py); bf16 takes tanh x = 1 - 2 / (1 + exp(2x)), whose absolute error,
+    <= 2e-7, is far below bf16's resolution. Any dtype on CUDA takes torch.tanh.
     """
     if x.device.type != "cpu":
         return torch.tanh(x)
