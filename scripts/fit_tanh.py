@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from deep.agent.networks import tanh_rational
+
 CLAMP = 7.90531110763549805
 
 
@@ -31,14 +33,10 @@ def max_ulps(p: np.ndarray, q: np.ndarray) -> float:
     """The largest error of the float32 evaluation over [-20, 20] and down to 1e-30, in float32 ulps."""
     grid = torch.cat([torch.linspace(-20, 20, 4_000_001), torch.logspace(-30, 1.3, 200_000),
                       -torch.logspace(-30, 1.3, 200_000)])  # fmt: skip
-    x = grid.clamp(-CLAMP, CLAMP)
-    square = x * x
-    num, den = torch.full_like(x, float(p[-1])), torch.full_like(x, float(q[-1]))
-    for a, b in zip(p[-2::-1], q[-2::-1]):
-        num, den = num * square + float(a), den * square + float(b)
+    got = tanh_rational(grid, tuple(map(float, p)), tuple(map(float, q)))
     exact = torch.tanh(grid.double())
     ulp = torch.finfo(torch.float32).eps * exact.float().double().abs().clamp(min=torch.finfo(torch.float32).tiny)
-    return float(((x * num / den).double() - exact).abs().div(ulp).max())
+    return float((got.double() - exact).abs().div(ulp).max())
 
 
 if __name__ == "__main__":

@@ -214,14 +214,17 @@ def numpy_route(x: torch.Tensor) -> bool:
     )  # fmt: skip
 
 
-def tanh_rational(x: torch.Tensor) -> torch.Tensor:
-    """tanh as x P(x^2) / Q(x^2) (TANH_P, TANH_Q) on x clamped to +-TANH_CLAMP: fused multiply-adds and
-    one division, which Inductor vectorizes into the loop around it (its own tanh costs 3.6x an exp of
-    the same values on the CPU). The clamp makes the derivative 0 beyond it (tanh's is < 5e-7 there)."""
+def tanh_rational(
+    x: torch.Tensor, p_coef: tuple[float, ...] = TANH_P, q_coef: tuple[float, ...] = TANH_Q
+) -> torch.Tensor:
+    """tanh as x P(x^2) / Q(x^2) (``p_coef``, ``q_coef`` from the lowest power up: TANH_P, TANH_Q, or a
+    candidate fit's in scripts/fit_tanh.py) on x clamped to +-TANH_CLAMP: fused multiply-adds and one
+    division, which Inductor vectorizes into the loop around it (its own tanh costs 3.6x an exp of the
+    same values on the CPU). The clamp makes the derivative 0 beyond it (tanh's is < 5e-7 there)."""
     x = x.clamp(-TANH_CLAMP, TANH_CLAMP)
     square = x * x
-    p, q = torch.full_like(x, TANH_P[-1]), torch.full_like(x, TANH_Q[-1])
-    for a, b in zip(reversed(TANH_P[:-1]), reversed(TANH_Q[:-1])):
+    p, q = torch.full_like(x, p_coef[-1]), torch.full_like(x, q_coef[-1])
+    for a, b in zip(reversed(p_coef[:-1]), reversed(q_coef[:-1])):
         p, q = p * square + a, q * square + b
     return x * p / q
 
