@@ -301,6 +301,40 @@ def test_existing_run_directory_needs_resume(tmp_path, capsys):
     assert "--resume" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("fidelity, members", [("reference", 1), pytest.param("paper", 2, marks=pytest.mark.slow)])
+def test_compiled_steps_equal_the_eager_steps(fidelity, members):
+    """Compiled on the CPU, each optimisation step is one graph (gradients by torch.func, clipping,
+    Adam, Polyak: ``fused_step``): after 3 updates it holds the eager learner's parameters, duals,
+    Adam moments and metrics up to float reassociation, in reference mode (its two steps around the
+    host temperature solve, Keras Adam) and with stacked members (``vmap`` inside the gradient; slow:
+    another compile; the short twin is the paper-mode K = 1 test below)."""
+    from test_deep_helpers import random_batch, small_hp
+
+    from deep.agent.learner import Learner
+    from deep.agent.update import target_spec
+
+    hp = small_hp(temperature_iterations=40).in_mode(fidelity)
+    learners = [Learner(3, 2, target_spec("ramu"), hp, "cpu", seeds=range(members), compile=c) for c in (False, True)]
+    assert learners[1].fused and not learners[0].fused
+    for step in range(3):
+        for learner in learners:
+            learner.update([random_batch(16, seed=10 * step + k) for k in range(members)])
+    eager, compiled = learners
+    for name, a in eager.params.items():
+        torch.testing.assert_close(a, compiled.params[name], rtol=1e-4, atol=1e-5, msg=name)
+    torch.testing.assert_close(eager.log_alphas, compiled.log_alphas)
+    moments = [[s[key] for s in learner.optimizer.state.values() for key in ("exp_avg", "exp_avg_sq", "step")]
+               for learner in learners]  # fmt: skip
+    stepped = sum(len(names) for names in eager.trainable.values())  # critics, policy, duals
+    assert len(moments[0]) == len(moments[1]) == 3 * stepped
+    for a, b in zip(*moments):  # to 1e-4 of each moment's largest entry
+        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-4 * a.abs().max().item())
+    torch.testing.assert_close(eager.metric_sums, compiled.metric_sums, rtol=1e-4, atol=1e-5)
+    fresh = Learner(3, 2, target_spec("ramu"), hp, "cpu", seeds=range(members))
+    for name in ("critics.net.output.bias", "policy.net.output.bias", "target_critics.net.output.bias"):
+        assert not torch.allclose(fresh.params[name], eager.params[name]), name  # the steps did move them
+
+
 @pytest.mark.parametrize("estep_critic", ["pessimistic", pytest.param("first", marks=pytest.mark.slow)])
 def test_compiled_update_equals_the_eager_update(estep_critic):
     """--compile runs the same ``losses`` through torch.compile: after 3 RAMU updates on the same batches
@@ -381,8 +415,9 @@ def test_tau_and_initial_covariance_multiplier_reach_the_learner():
     hp = RunConfig("cartpole_swingup", algo="mpo", hidden=16, tau=0.25, init_log_alpha_std=2.0).hyperparameters()
     learner = Learner(3, 1, target_spec("mpo"), hp, "cpu", seeds=0)
     assert torch.equal(learner.log_alphas[0, 1].detach(), torch.full((1,), 2.0))
-    targets = learner.polyak_critics[0] + learner.polyak_policy[0]
-    online = learner.polyak_critics[1] + learner.polyak_policy[1]
+    names = [n for n in learner.params if n.startswith("target_")]
+    targets = [learner.params[n] for n in names]
+    online = [learner.params[n.removeprefix("target_")] for n in names]
     before = [t.detach().clone() for t in targets]
     gen = torch.Generator().manual_seed(0)
     b = hp.batch_size

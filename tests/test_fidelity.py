@@ -284,6 +284,37 @@ def test_keras_adam_adds_epsilon_outside_the_bias_correction():
     assert abs(q[0].item() - hand[0]) > 0.01 * abs(hand[0])
 
 
+@pytest.mark.parametrize("compiled", [False, True])
+def test_adam_of_the_compiled_update_is_torchs_fused_adam(compiled):
+    """``adam_`` (the compiled update's Adam) follows torch's fused Adam kernel: after 40 steps with two
+    groups' learning rates and gradients from 1e-6 to 10 (where eps matters) the parameters agree to
+    1e-5 relative (float32 ulps accumulated; eps or a bias correction misplaced moves them by ~1e-4),
+    eager and through torch.compile; the moments and step counts too."""
+    from deep.agent.learner import adam_, adam_moments
+
+    torch.manual_seed(0)
+    start = [torch.randn(3, 7, 5), torch.randn(3, 1, 9)]
+    fused_params, ours = [p.clone() for p in start], [p.clone() for p in start]
+    lrs = [1e-4, 1e-2]
+    fused = torch.optim.Adam([{"params": [p], "lr": lr} for p, lr in zip(fused_params, lrs)], fused=True, eps=1e-8)
+    holder = torch.optim.Adam(ours, eps=1e-8)  # only holds the moments
+    step = torch.compile(adam_, dynamic=False) if compiled else adam_
+    for _ in range(40):
+        grads = [torch.randn_like(p) * 10.0 ** torch.randint(-6, 2, ()).item() for p in start]
+        for p, g in zip(fused_params, grads):
+            p.grad = g.clone()
+        fused.step()
+        step(ours, grads, *adam_moments(holder, ours), lrs, (0.9, 0.999), 1e-8)
+    for p, q, start_p in zip(fused_params, ours, start):
+        torch.testing.assert_close(q, p, rtol=1e-5, atol=1e-9)
+        assert (q - start_p).abs().max() > 1e-3  # they moved
+    for p, q in zip(fused_params, ours):
+        a, b = fused.state[p], holder.state[q]
+        assert a["step"].item() == b["step"].item() == 40
+        torch.testing.assert_close(b["exp_avg"], a["exp_avg"], rtol=1e-5, atol=1e-12)
+        torch.testing.assert_close(b["exp_avg_sq"], a["exp_avg_sq"], rtol=1e-5, atol=1e-20)
+
+
 def test_clip_without_epsilon_is_tf_clip_by_global_norm():
     """Scaled by exactly 0.5 / ||g|| (float32), where torch's rule divides by ||g|| + 1e-6 (the control)."""
     for eps, equal in ((0.0, True), (1e-6, False)):

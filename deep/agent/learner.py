@@ -1,5 +1,6 @@
 """The learner's shell: K seeds' parameters, optimizer and generators, and the stacking transform
-that runs the pure update (deep/agent/update.py) for all of them at once.
+that runs the pure update (deep/agent/update.py) for all of them at once; compiled on the CPU, each
+optimisation step is one graph (``fused_step``).
 
 ``Learner`` owns parameters, the optimizer and the random generators, draws the noise, and applies
 one optimizer step and the Polyak averaging. It holds K members (seeds) stacked along a leading axis
@@ -94,12 +95,104 @@ def clip_grad_norms_(grads: list[torch.Tensor], max_norm: float, eps: float = 1e
     """``torch.nn.utils.clip_grad_norm_``'s rule per member: grads [(K, ...)] -> member k's tensors
     scaled by min(1, max_norm / (||g_k|| + eps)), ||g_k|| the 2-norm over all of its tensors
     (eps = 0: ``tf.clip_by_global_norm``'s rule). Returns the norms (K,) before clipping. In place,
-    no host sync."""
+    no host sync (also inside a compiled update)."""
     norms = torch.stack([torch.linalg.vector_norm(g.flatten(1), dim=1) for g in grads])  # (P, K)
     total = torch.linalg.vector_norm(norms, dim=0)
     scale = (max_norm / (total + eps)).clamp(max=1.0)
     torch._foreach_mul_(grads, [scale.view(-1, *[1] * (g.dim() - 1)) for g in grads])
     return total
+
+
+def adam_moments(optimizer: torch.optim.Optimizer, tensors: Sequence[torch.Tensor]) -> tuple[list, list, list]:
+    """(exp_avgs, exp_avg_sqs, steps) of ``tensors`` in ``optimizer``'s state, created as torch's
+    fused Adam creates them on its first step where missing (zeros; the step a float32 scalar on the
+    tensor's device), so that both optimizers' checkpoints have one layout."""
+    for p in tensors:
+        if not optimizer.state[p]:
+            optimizer.state[p] = {"step": torch.zeros((), dtype=torch.float32, device=p.device),
+                                  "exp_avg": torch.zeros_like(p), "exp_avg_sq": torch.zeros_like(p)}  # fmt: skip
+    states = [optimizer.state[p] for p in tensors]
+    return [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states], [s["step"] for s in states]
+
+
+def adam_(
+    params: Sequence[torch.Tensor], grads: Sequence[torch.Tensor], exp_avgs: Sequence[torch.Tensor],
+    exp_avg_sqs: Sequence[torch.Tensor], steps: Sequence[torch.Tensor], lrs: Sequence[float],
+    betas: tuple[float, float], eps: float,
+) -> None:  # fmt: skip
+    """One step of torch's Adam with the arithmetic of its fused CPU kernel, in place, for the
+    compiled update (``fused_step``; eager runs take the kernel itself): with t the step,
+        m <- b1 m + (1 - b1) g,  v <- b2 v + (1 - b2) g^2,
+        p <- p - (lr / (1 - b1^t)) m / (sqrt(v) / sqrt(1 - b2^t) + eps),
+    the two bias corrections in float64 and rounded once to float32, as the kernel computes them."""
+    b1, b2 = betas
+    for p, g, m, v, t, lr in zip(params, grads, exp_avgs, exp_avg_sqs, steps, lrs):
+        t.add_(1.0)
+        step_size = (lr / (1.0 - b1 ** t.double())).float()
+        bias_correction2_sqrt = torch.sqrt(1.0 - b2 ** t.double()).float()
+        m.mul_(b1).add_(g * (1.0 - b1))
+        v.mul_(b2).add_(g * g * (1.0 - b2))
+        p.sub_(step_size * m / (v.sqrt() / bias_correction2_sqrt + eps))
+
+
+def keras_adam_(
+    params: Sequence[torch.Tensor], grads: Sequence[torch.Tensor], exp_avgs: Sequence[torch.Tensor],
+    exp_avg_sqs: Sequence[torch.Tensor], steps: Sequence[torch.Tensor], lrs: Sequence[float],
+    betas: tuple[float, float], eps: float,
+) -> None:  # fmt: skip
+    """One step of Adam as Keras steps it (``KerasAdam``), in place: eager and in the compiled update."""
+    b1, b2 = betas
+    torch._foreach_add_(list(steps), 1.0)
+    torch._foreach_lerp_(list(exp_avgs), list(grads), 1.0 - b1)
+    torch._foreach_lerp_(list(exp_avg_sqs), torch._foreach_mul(list(grads), list(grads)), 1.0 - b2)
+    for param, mean, second, t, lr in zip(params, exp_avgs, exp_avg_sqs, steps, lrs):
+        alpha = lr * torch.sqrt(1.0 - b2**t) / (1.0 - b1**t)
+        param.sub_(alpha * mean / (second.sqrt() + eps))
+
+
+# The M-step duals' name among an update's trainable tensors (they live in State, not in the modules).
+DUALS = "log_alphas"
+
+
+def fused_step(loss_fn, trainable: Sequence[str], lrs: Sequence[float], betas: tuple[float, float], eps: float,
+               keras: bool, hp: Hyperparameters):  # fmt: skip
+    """One optimisation step of ``loss_fn`` as one function, which ``torch.compile`` makes one graph
+    (no autograd engine, optimizer or Python between the pieces): the same step as the eager
+    learner's backward, per-member clipping of the policy's gradients (``clip_grad_norms_``), Adam
+    (``adam_``, or ``keras_adam_`` in reference mode) and Polyak averaging of the targets of what
+    was stepped.
+
+    ``loss_fn(params {name: (K, ...)}, state, *args) -> (loss (K,), *outputs)`` (``stacked_losses``);
+    ``trainable``: the names of the tensors it steps (module parameters, and ``DUALS`` for
+    ``state.log_alphas``), with their learning rates ``lrs``. Returns step(params, state, moments,
+    *args) -> (loss (K,), *outputs), which updates params, state.log_alphas and moments
+    (``adam_moments``' lists, in ``trainable``'s order) in place. Gradients by ``torch.func.grad`` of
+    the members' summed loss: each member's gradient is its own loss's, as in the eager backward.
+    Every trainable tensor gets one (zero if unused, where the eager optimizer would skip it; none of
+    the update's is unused: the eager-vs-compiled tests compare every parameter and moment).
+    """
+    policy = [i for i, name in enumerate(trainable) if name.startswith("policy.")]
+    targets = [f"target_{name}" for name in trainable if name != DUALS]
+    stepped = [name for name in trainable if name != DUALS]
+    optimizer_step = keras_adam_ if keras else adam_
+
+    def step(params, state, moments, *args):
+        tensors = {name: state.log_alphas if name == DUALS else params[name] for name in trainable}
+
+        def total(tensors):
+            modules = {**params, **{name: tensors[name] for name in stepped}}
+            loss, *outputs = loss_fn(modules, state._replace(log_alphas=tensors.get(DUALS, state.log_alphas)), *args)
+            return loss.sum(), (loss, outputs)
+
+        grads, (loss, outputs) = torch.func.grad(total, has_aux=True)(tensors)
+        grads = [grads[name] for name in trainable]
+        if policy:
+            clip_grad_norms_([grads[i] for i in policy], hp.grad_clip, hp.grad_clip_eps)
+        optimizer_step([tensors[name] for name in trainable], grads, *moments, lrs, betas, eps)
+        torch._foreach_lerp_([params[t] for t in targets], [params[s] for s in stepped], hp.tau)
+        return (loss, *outputs)
+
+    return step
 
 
 def alias_parameters(module: nn.Module, params: dict[str, torch.Tensor], k: int) -> nn.Module:
@@ -122,7 +215,8 @@ def mpo_adam(hp: Hyperparameters, policy: list, log_alphas: torch.Tensor, critic
     """One Adam with groups [critics,] policy, duals: torch's fused Adam in paper mode (one kernel per
     group: 4.5 -> 1.1 ms per step for one member's parameters on 2 CPU cores, benchmarks/README.md),
     ``KerasAdam`` in reference mode. A parameter without a gradient is not stepped, so the reference
-    mode's critic and actor steps each step their own groups."""
+    mode's critic and actor steps each step their own groups. The compiled CPU update keeps its state
+    here but steps inside its graph (``fused_step``: ``adam_``, ``keras_adam_``)."""
     groups = [] if critics is None else [{"params": critics, "lr": hp.learning_rate}]
     groups += [{"params": policy, "lr": hp.learning_rate}, {"params": [log_alphas], "lr": hp.dual_learning_rate}]
     if hp.reference:
@@ -145,23 +239,9 @@ class KerasAdam(torch.optim.Optimizer):
     def step(self, closure=None):
         for group in self.param_groups:
             params = [p for p in group["params"] if p.grad is not None]
-            if not params:
-                continue
-            (b1, b2), lr, eps = group["betas"], group["lr"], group["eps"]
-            for p in params:
-                if not self.state[p]:
-                    self.state[p] = {"step": torch.zeros((), dtype=torch.float32, device=p.device),
-                                     "exp_avg": torch.zeros_like(p), "exp_avg_sq": torch.zeros_like(p)}  # fmt: skip
-            states = [self.state[p] for p in params]
-            grads = [p.grad for p in params]
-            m, v = [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states]
-            steps = [s["step"] for s in states]
-            torch._foreach_add_(steps, 1.0)
-            torch._foreach_lerp_(m, grads, 1.0 - b1)
-            torch._foreach_lerp_(v, torch._foreach_mul(grads, grads), 1.0 - b2)
-            for param, mean, second, t in zip(params, m, v, steps):
-                alpha = lr * torch.sqrt(1.0 - b2**t) / (1.0 - b1**t)
-                param.sub_(alpha * mean / (second.sqrt() + eps))
+            if params:
+                keras_adam_(params, [p.grad for p in params], *adam_moments(self, params), [group["lr"]] * len(params),
+                            group["betas"], group["eps"])  # fmt: skip
         return None
 
 
@@ -242,17 +322,33 @@ class Learner:
         self.nets = self.members[0]
         # Reference mode solves its temperatures on the host between two graphs: no CUDA-graph capture.
         self.cuda_graphs = compile and self.device.type == "cuda" and not hp.reference
+        # On the CPU a compiled update is one graph per optimisation step (``fused_step``); on CUDA the
+        # losses are compiled (and captured) and the optimizer steps outside.
+        self.fused = compile and self.device.type == "cpu"
+        # What each optimisation step steps: paper mode's one step all of it, reference mode's critic
+        # step the critics, its policy step the policy and the duals.
+        prefixes = {"losses": ("critics.", "policy.", DUALS), "critic": ("critics.",), "policy": ("policy.", DUALS)}
+        phases = ("critic", "estep", "policy") if hp.reference else ("losses",)
+        self.trainable = {phase: [n for prefix in prefixes[phase] for n in (*self.params, DUALS) if n.startswith(prefix)]
+                          for phase in phases if phase in prefixes}  # fmt: skip
+        losses = {phase: stacked_losses(template, k, compile and (phase == "estep" or not self.fused), self.cuda_graphs,
+                                        phase) for phase in phases}  # fmt: skip
         if hp.reference:
-            self.phases = {phase: stacked_losses(template, k, compile, False, phase)
-                           for phase in ("critic", "estep", "policy")}  # fmt: skip
+            self.phases = losses
         else:
-            self.losses = stacked_losses(template, k, compile, self.cuda_graphs)
+            self.losses = losses["losses"]
         dev = {"device": self.device, "dtype": torch.float32}
         self.log_alphas = initial_log_alphas(hp, action_dim, self.device).repeat(k, 1, 1).requires_grad_(True)
         group = lambda prefix: [p for n, p in self.params.items() if n.startswith(prefix)]  # noqa: E731
         self.optimizer = mpo_adam(hp, group("policy."), self.log_alphas, critics=group("critics."))
-        self.polyak_critics = (group("target_critics."), group("critics."))
-        self.polyak_policy = (group("target_policy."), group("policy."))
+        if self.fused:
+            lr = {id(p): g["lr"] for g in self.optimizer.param_groups for p in g["params"]}
+            betas, eps = self.optimizer.param_groups[0]["betas"], self.optimizer.param_groups[0]["eps"]
+            self.steps = {
+                phase: torch.compile(fused_step(losses[phase], names, [lr[id(t)] for t in self.trainable_tensors(phase)],
+                                                betas, eps, hp.reference, hp), dynamic=False)
+                for phase, names in self.trainable.items()
+            }  # fmt: skip
         self.obs_mean = torch.zeros(k, obs_dim, **dev)
         self.obs_std = torch.ones(k, obs_dim, **dev)
         self.return_std = torch.ones(k, OBJECTIVES, **dev)
@@ -278,6 +374,10 @@ class Learner:
         for target in (nets.target_policy, nets.target_critics):
             target.requires_grad_(False)
         return nets
+
+    def trainable_tensors(self, phase: str) -> list[torch.Tensor]:
+        """The tensors one optimisation step of ``phase`` steps, in ``self.trainable[phase]``'s order."""
+        return [self.log_alphas if n == DUALS else self.params[n] for n in self.trainable[phase]]
 
     @property
     def generator(self) -> torch.Generator:
@@ -313,15 +413,29 @@ class Learner:
         stack = lambda items: pytree.tree_map(lambda *t: torch.stack(t), *items)  # noqa: E731
         if hp.reference:
             return self._reference_update(stack(batches), stack(noise))
-        if self.cuda_graphs:  # a new iteration: the previous replay's outputs may be overwritten
-            torch.compiler.cudagraph_mark_step_begin()
-        loss, log_temperatures, metrics = self.losses(self.params, self.stacked_state(), stack(batches), stack(noise))
-        self._step(loss)
-        with torch.no_grad():
-            torch._foreach_lerp_(self.polyak_critics[0] + self.polyak_policy[0],
-                                 self.polyak_critics[1] + self.polyak_policy[1], hp.tau)  # fmt: skip
+        loss, log_temperatures, metrics = self._optimise("losses", stack(batches), stack(noise))
         self.log_temperatures = log_temperatures.detach().clone()  # a copy: it outlives a CUDA-graph replay
         self.metrics.add(metrics)
+
+    def _optimise(self, phase: str, *args) -> tuple:
+        """One optimisation step of ``phase``'s loss and the Polyak averaging of the targets of what it
+        stepped (``self.trainable[phase]``): its outputs (loss (K,), ...). Compiled on the CPU: one
+        graph (``fused_step``); else the losses, then backward, clipping and the optimizer step."""
+        state = self.stacked_state()
+        if self.fused:
+            tensors = self.trainable_tensors(phase)
+            moments = adam_moments(self.optimizer, tensors)
+            with torch.no_grad():  # the step is pure but for its in-place writes; detached views share storage
+                params = {name: p.detach() for name, p in self.params.items()}
+                return self.steps[phase](params, state._replace(log_alphas=self.log_alphas.detach()), moments, *args)
+        if self.cuda_graphs:  # a new iteration: the previous replay's outputs may be overwritten
+            torch.compiler.cudagraph_mark_step_begin()
+        loss, *outputs = (self.losses if phase == "losses" else self.phases[phase])(self.params, state, *args)
+        self._step(loss)
+        targets = [n for n in self.trainable[phase] if n != DUALS]
+        with torch.no_grad():
+            torch._foreach_lerp_([self.params[f"target_{n}"] for n in targets], [self.params[n] for n in targets], self.hp.tau)
+        return (loss, *outputs)
 
     def _step(self, loss: torch.Tensor) -> None:
         """Backward ``loss`` (K,), clip the policy's gradients per member, step what has gradients."""
@@ -336,19 +450,12 @@ class Learner:
         """The authors' order: critics step, target critics Polyak; then the E-step on the stepped
         target critics with the temperatures solved by SLSQP on the host (one device-to-host copy of
         the E-step values per update), the policy and duals step, the target policy Polyak."""
-        hp, state = self.hp, self.stacked_state()
-        critic_loss, actions, mean_target, std_target = self.phases["critic"](self.params, state, batch, noise)
-        self._step(critic_loss)
-        with torch.no_grad():
-            torch._foreach_lerp_(*self.polyak_critics, hp.tau)
-        e_step_q, estimate, cost_branch, q_reward = self.phases["estep"](self.params, state, batch, actions)
+        critic_loss, actions, mean_target, std_target = self._optimise("critic", batch, noise)
+        e_step_q, estimate, cost_branch, q_reward = self.phases["estep"](self.params, self.stacked_state(), batch, actions)
         self.log_temperatures = self.slsqp_temperatures(e_step_q)
-        loss, weights_kl, diag = self.phases["policy"](
-            self.params, state, batch, actions, mean_target, std_target, e_step_q, self.log_temperatures
+        _, weights_kl, diag = self._optimise(
+            "policy", batch, actions, mean_target, std_target, e_step_q, self.log_temperatures
         )
-        self._step(loss)
-        with torch.no_grad():
-            torch._foreach_lerp_(*self.polyak_policy, hp.tau)
         metrics = torch.stack([
             update.metric_vector(critic_loss[k], diag["policy_loss"][k], self.log_temperatures[k], weights_kl[k],
                                  {key: v[k] for key, v in diag.items()}, q_reward[k], estimate[k], cost_branch[k])
