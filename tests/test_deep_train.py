@@ -323,12 +323,11 @@ def test_compiled_steps_equal_the_eager_steps(fidelity, members):
     for name, a in eager.params.items():
         torch.testing.assert_close(a, compiled.params[name], rtol=1e-4, atol=1e-5, msg=name)
     torch.testing.assert_close(eager.log_alphas, compiled.log_alphas)
-    moments = [[s[key] for s in learner.optimizer.state.values() for key in ("exp_avg", "exp_avg_sq", "step")]
-               for learner in learners]  # fmt: skip
-    stepped = sum(len(names) for names in eager.trainable.values())  # critics, policy, duals
-    assert len(moments[0]) == len(moments[1]) == 3 * stepped
-    for a, b in zip(*moments):  # to 1e-4 of each moment's largest entry
-        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-4 * a.abs().max().item())
+    for phase, names in eager.trainable.items():  # every stepped tensor's Adam state: critics, policy, duals
+        for name, p, q in zip(names, eager.trainable_tensors(phase), compiled.trainable_tensors(phase)):
+            for key in ("exp_avg", "exp_avg_sq", "step"):  # to 1e-4 of each moment's largest entry
+                a, b = eager.optimizer.state[p][key], compiled.optimizer.state[q][key]
+                torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-4 * a.abs().max().item(), msg=f"{name} {key}")
     torch.testing.assert_close(eager.metric_sums, compiled.metric_sums, rtol=1e-4, atol=1e-5)
     fresh = Learner(3, 2, target_spec("ramu"), hp, "cpu", seeds=range(members))
     for name in ("critics.net.output.bias", "policy.net.output.bias", "target_critics.net.output.bias"):
