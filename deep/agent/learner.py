@@ -75,8 +75,12 @@ def stacked_losses(
     # K = 1 is the stack of one, but vmap's per-op batching rules cost ~20% of an eager update on
     # CPU (benchmarks/README.md), so it calls the same function on member 0 and restores the axis.
     fn = vmap(member) if members > 1 else lambda *args: _unsqueeze(member(*(_first(a) for a in args)))
-    if not compile:
-        return fn
+    return compiled(fn, cuda_graphs) if compile else fn
+
+
+def compiled(fn, cuda_graphs: bool = False):
+    """``fn`` through ``torch.compile`` (static shapes; ``cuda_graphs``: ``mode="reduce-overhead"``),
+    as the learner compiles its losses and its optimisation steps."""
     # Dynamo warns that it traces through array_api_compat's lru_cache'd type checks (in
     # ramu_ref.sample_risk); those are pure functions of the array type, so tracing them is exact.
     warnings.filterwarnings("ignore", message="Dynamo detected a call to a `functools.lru_cache`", category=UserWarning)
@@ -341,12 +345,18 @@ class Learner:
         self.log_alphas = initial_log_alphas(hp, action_dim, self.device).repeat(k, 1, 1).requires_grad_(True)
         group = lambda prefix: [p for n, p in self.params.items() if n.startswith(prefix)]  # noqa: E731
         self.optimizer = mpo_adam(hp, group("policy."), self.log_alphas, critics=group("critics."))
+        # Per step, the targets and the online tensors they follow (Polyak averaging of the eager path).
+        self.polyak = {phase: ([self.params[f"target_{n}"] for n in names if n != DUALS],
+                               [self.params[n] for n in names if n != DUALS])
+                       for phase, names in self.trainable.items()}  # fmt: skip
         if self.fused:
+            # What the compiled steps read and write in place: views of the parameters, without autograd.
+            self.detached = {name: p.detach() for name, p in self.params.items()}
             lr = {id(p): g["lr"] for g in self.optimizer.param_groups for p in g["params"]}
             betas, eps = self.optimizer.param_groups[0]["betas"], self.optimizer.param_groups[0]["eps"]
             self.steps = {
-                phase: torch.compile(fused_step(losses[phase], names, [lr[id(t)] for t in self.trainable_tensors(phase)],
-                                                betas, eps, hp.reference, hp), dynamic=False)
+                phase: compiled(fused_step(losses[phase], names, [lr[id(t)] for t in self.trainable_tensors(phase)],
+                                           betas, eps, hp.reference, hp))
                 for phase, names in self.trainable.items()
             }  # fmt: skip
         self.obs_mean = torch.zeros(k, obs_dim, **dev)
@@ -425,16 +435,15 @@ class Learner:
         if self.fused:
             tensors = self.trainable_tensors(phase)
             moments = adam_moments(self.optimizer, tensors)
-            with torch.no_grad():  # the step is pure but for its in-place writes; detached views share storage
-                params = {name: p.detach() for name, p in self.params.items()}
-                return self.steps[phase](params, state._replace(log_alphas=self.log_alphas.detach()), moments, *args)
+            with torch.no_grad():  # the step is pure but for its in-place writes into the shared storage
+                return self.steps[phase](self.detached, state._replace(log_alphas=self.log_alphas.detach()), moments,
+                                         *args)  # fmt: skip
         if self.cuda_graphs:  # a new iteration: the previous replay's outputs may be overwritten
             torch.compiler.cudagraph_mark_step_begin()
         loss, *outputs = (self.losses if phase == "losses" else self.phases[phase])(self.params, state, *args)
         self._step(loss)
-        targets = [n for n in self.trainable[phase] if n != DUALS]
         with torch.no_grad():
-            torch._foreach_lerp_([self.params[f"target_{n}"] for n in targets], [self.params[n] for n in targets], self.hp.tau)
+            torch._foreach_lerp_(*self.polyak[phase], self.hp.tau)
         return (loss, *outputs)
 
     def _step(self, loss: torch.Tensor) -> None:
