@@ -19,7 +19,18 @@ from test_deep_helpers import ACTION_DIM, OBS_DIM, random_batch, small_hp, small
 from deep.agent import mpo
 from deep.agent.adversary import Adversary, adversary_losses
 from deep.agent.learner import Learner
-from deep.agent.networks import NUMPY_TANH, TANH_CLAMP, TANH_P, TANH_Q, Critics, numpy_route, tanh
+from deep.agent.networks import (
+    NUMPY_EXPM1,
+    NUMPY_TANH,
+    TANH_CLAMP,
+    TANH_P,
+    TANH_Q,
+    Critics,
+    elu,
+    numpy_elu,
+    numpy_route,
+    tanh,
+)
 from deep.agent.update import critic_targets, estep_values, losses, normalize, sample_noise, target_spec
 from deep.config import Hyperparameters
 from deep.run.train import RunConfig, train
@@ -194,6 +205,45 @@ def test_eager_float32_tanh_without_autograd_takes_numpy_within_one_and_a_half_u
     routes = []
     batched = torch.func.vmap(lambda v: routes.append(numpy_route(v)) or tanh(v))(rows)
     assert routes == [False] and torch.equal(batched, torch.tanh(rows))
+
+
+def test_eager_float32_elu_without_autograd_and_on_one_thread_takes_numpy_within_two_and_a_half_ulps():
+    """Eager float32 ELU of a tensor that needs no gradient, with one torch thread, runs in NumPy
+    (``numpy_elu``) where its expm1 is vectorized (``NUMPY_EXPM1``): x itself for x > 0, within 2.5
+    float32 ulps of the float64 expm1 for x <= 0 (measured 2.15 on EPYC4; torch's: 1.0), F.elu's
+    values at +-0, +-inf and NaN, no overflow warning where expm1 overflows, the input untouched. With
+    autograd, with two threads and inside vmap: torch's F.elu, its values and gradient exactly."""
+    import warnings
+
+    x = torch.cat([torch.linspace(-30, 30, 600_001), torch.logspace(-30, 1.5, 20_000), -torch.logspace(-30, 1.5, 20_000),
+                   torch.tensor([0.0, -0.0, 88.8, 89.0, 1e4, -1e4, -1e-45])])  # fmt: skip
+    special = torch.tensor([float("inf"), -float("inf"), float("nan")])
+    kept = x.clone()
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            got, got_special = elu(x), elu(special)
+        assert torch.equal(x, kept)
+        assert torch.equal(got, torch.from_numpy(numpy_elu(x.numpy())) if NUMPY_EXPM1 else F.elu(x))
+        assert torch.equal(got[x > 0], x[x > 0])
+        exact = torch.where(x.double() > 0, x.double(), torch.expm1(x.double()))
+        assert float32_ulps(got, exact).max() <= 2.5
+        assert torch.equal(got_special[:2], torch.tensor([float("inf"), -1.0])) and got_special[2].isnan()
+
+        with_grad = x.clone().requires_grad_(True)
+        out = elu(with_grad)
+        out.sum().backward()
+        reference = x.clone().requires_grad_(True)
+        F.elu(reference).sum().backward()
+        assert torch.equal(out.detach(), F.elu(x)) and torch.equal(with_grad.grad, reference.grad)
+        rows = x[:640_000].view(4, -1)
+        assert torch.equal(torch.func.vmap(elu)(rows), F.elu(rows))
+        torch.set_num_threads(2)
+        assert numpy_route(x) and torch.equal(elu(x), F.elu(x))
+    finally:
+        torch.set_num_threads(threads)
 
 
 def test_numpy_tanh_follows_numpys_dispatch():

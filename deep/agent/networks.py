@@ -127,7 +127,7 @@ def mlp_forward(
         h = h.flatten(-3, -2)
     h = tanh(torch.addcmul(params.norm_bias, h, params.norm_weight))
     for w, b in hidden:
-        h = F.elu(affine(h, w, b))
+        h = elu(affine(h, w, b))
     return affine(h, w_out, b_out).float()
 
 
@@ -196,15 +196,41 @@ def numpy_simd(function: str) -> bool:
     return bool(loops) and all(not loop["current"].startswith("baseline") for loop in loops.values())
 
 
-# Whether tanh may take NumPy (``numpy_route``): NumPy's float32 tanh is vectorized from AVX2 up.
+# Whether tanh and ELU may take NumPy (``numpy_route``): NumPy's float32 tanh is vectorized from AVX2
+# up, its expm1 (ELU's) from AVX-512 up.
 NUMPY_TANH = numpy_simd("tanh")
+NUMPY_EXPM1 = numpy_simd("expm1")
+
+
+def elu(x: torch.Tensor) -> torch.Tensor:
+    """ELU (alpha 1). Eager float32 on the ``numpy_route`` with one torch thread, where NumPy's expm1
+    is vectorized (``NUMPY_EXPM1``): ``numpy_elu`` (x itself for x > 0, NumPy's expm1 for x <= 0):
+    1.4x faster than torch's ELU on the E-step's rows on EPYC4 (1.65 against 2.36 ms on 1.3M values,
+    torch's expm1 being the slow part; benchmarks/README.md). With more threads torch's ELU runs
+    in parallel and NumPy's would not; with autograd, under ``torch.compile``, inside vmap and on
+    CUDA, torch's own."""
+    if NUMPY_EXPM1 and numpy_route(x) and torch.get_num_threads() == 1:
+        out = torch.empty_like(x)
+        numpy_elu(x.numpy(), out=out.numpy())
+        return out
+    return F.elu(x)
+
+
+def numpy_elu(a: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """ELU (alpha 1) in NumPy: max(a, min(expm1 a, 0)), which is a for a > 0 (where expm1 a > a) and
+    expm1 a for a <= 0 (where 0 >= expm1 a >= a): one transcendental pass and two cheap ones, into
+    ``out`` if given. NaN stays NaN, +-inf go to +inf and -1 as in ``F.elu``."""
+    with np.errstate(over="ignore"):  # expm1 a = inf for a > 88.7, where the max takes a
+        out = np.expm1(a, out=out)
+    np.minimum(out, 0, out=out)
+    return np.maximum(out, a, out=out)
 
 
 def numpy_route(x: torch.Tensor) -> bool:
-    """Whether ``tanh`` of ``x`` may run in NumPy (where ``NUMPY_TANH`` says its loop is vectorized):
-    eager float32 on the CPU, outside autograd (``x`` needs no gradient: the E-step's and the
-    targets' passes), not traced by ``torch.compile`` nor wrapped by ``torch.func`` (a stacked
-    learner's vmap), contiguous. torch's CPU tanh runs ~7x slower than NumPy's vectorized loop on
+    """Whether ``tanh`` or ``elu`` of ``x`` may run in NumPy (where ``NUMPY_TANH`` or ``NUMPY_EXPM1``
+    says its loop is vectorized): eager float32 on the CPU, outside autograd (``x`` needs no
+    gradient: the E-step's and the targets' passes), not traced by ``torch.compile`` nor wrapped by
+    ``torch.func`` (a stacked learner's vmap), contiguous. torch's CPU tanh runs ~7x slower than NumPy's vectorized loop on
     EPYC4 (1.3M float32 values: 3.8 vs 0.53 ms, benchmarks/README.md), faster than torch's even on two
     threads, and NumPy's is within 1.4 ulps of the float64 tanh (tests/test_deep_precision.py). The
     actor's ``numpy_forward`` uses the same NumPy tanh."""
@@ -278,7 +304,7 @@ def numpy_forward(params: NumpyMlp, x: np.ndarray) -> np.ndarray:
     CPU) costs more than the arithmetic, numpy's ufuncs about a third of that; a stacked run's K
     policies take one batched call per step. Tested equal to ``mlp_forward``
     (tests/test_deep_actor.py). LayerNorm as in ``F.layer_norm`` (biased variance, the network's epsilon);
-    ELU(h) = max(h, 0) + expm1(min(h, 0)).
+    ELU by ``numpy_elu``.
     """
     (w0, b0), *hidden, (w_out, b_out) = params.layers
     linear = lambda h, w, b: (h[..., None, :] @ w)[..., 0, :] + b  # noqa: E731
@@ -288,8 +314,7 @@ def numpy_forward(params: NumpyMlp, x: np.ndarray) -> np.ndarray:
     h *= params.norm_weight / np.sqrt((h * h).sum(axis=-1, keepdims=True) / width + np.float32(params.norm_eps))
     h = np.tanh(h + params.norm_bias)
     for w, b in hidden:
-        h = linear(h, w, b)
-        h = np.maximum(h, 0.0) + np.expm1(np.minimum(h, 0.0))
+        h = numpy_elu(linear(h, w, b))
     return linear(h, w_out, b_out)
 
 
