@@ -65,3 +65,43 @@ def test_watch_samples_a_process_until_it_ends(tmp_path):
     lines = out.read_text().splitlines()
     assert lines[0].startswith("time,pid,cpu_s") and len(lines) >= 4
     assert all(line.split(",")[1] == str(sleeper.pid) for line in lines[1:])
+
+
+def test_common_window_takes_only_the_blocks_both_runs_ran_at_once():
+    """run_pair.common_window: after both runs' first block with updates, before either ends; the
+    rates from the blocks wholly inside it, worked out by hand below."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from run_pair import common_window
+
+    def rows(times, rates):
+        return [{"step": 100.0 * (i + 1), "updates_per_s": r, "wall_time": t} for i, (t, r) in enumerate(zip(times, rates))]
+
+    a = rows([0, 10, 20, 30, 40], [float("nan"), 5, 6, 7, 8])
+    b = rows([0, 15, 22, 29, 36, 43], [float("nan"), 1, 2, 3, 4, 9])
+    start, end, rates = common_window({"a": a, "b": b})
+    assert (start, end) == (15, 40)
+    # a: blocks 20-30 and 30-40 (10-20 began before 15); b: 15-22, 22-29, 29-36 (36-43 ends after 40)
+    assert rates["a"]["steps"] == 200 and rates["a"]["seconds"] == 20 and rates["a"]["steps_per_s"] == 10
+    assert rates["b"]["steps"] == 300 and rates["b"]["seconds"] == 21 and rates["b"]["steps_per_s"] == pytest.approx(300 / 21)
+    assert (rates["a"]["updates_per_s_min"], rates["a"]["updates_per_s_max"]) == (7, 8)
+    assert (rates["b"]["updates_per_s_min"], rates["b"]["updates_per_s_max"]) == (2, 4)
+    with pytest.raises(ValueError, match="no block of run 'b'"):
+        common_window({"a": a, "b": rows([0, 15, 45], [float("nan"), 1, 2])})
+    with pytest.raises(ValueError, match="at least two blocks"):
+        common_window({"a": a, "b": b[:2]})
+
+
+def test_run_pair_runs_two_trees_side_by_side(tmp_path):
+    tiny = ["cartpole_swingup", "--algo", "safe", "--steps", "400", "--initial-steps", "100", "--block", "50",
+            "--episode-steps", "100", "--hidden", "16", "--batch-size", "32", "--action-samples", "4", "--threads", "1"]  # fmt: skip
+    script = [sys.executable, str(ROOT / "benchmarks" / "run_pair.py"), str(ROOT), str(ROOT), "--out"]
+    done = subprocess.run([*script, str(tmp_path / "pair"), "--", *tiny], cwd=ROOT, capture_output=True, text=True,
+                          timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:] + done.stdout[-2000:]
+    for name in (f"a-{ROOT.name}", f"b-{ROOT.name}"):
+        assert (tmp_path / "pair" / name / "blocks.csv").is_file()
+        assert f"{name}: " in done.stdout and "steps with updates in the common window" in done.stdout, done.stdout
+    assert f"b-{ROOT.name} / a-{ROOT.name}: " in done.stdout
+    again = subprocess.run([*script, str(tmp_path / "pair"), "--", *tiny], cwd=ROOT, capture_output=True, text=True,
+                           timeout=60)  # fmt: skip
+    assert again.returncode != 0 and "exists" in again.stderr
