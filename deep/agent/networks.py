@@ -179,9 +179,7 @@ def tanh(x: torch.Tensor) -> torch.Tensor:
     if x.dtype == torch.bfloat16:
         return torch.tanh(x.float()).to(x.dtype)
     if NUMPY_TANH and numpy_route(x):
-        out = torch.empty_like(x)
-        np.tanh(x.numpy(), out=out.numpy())
-        return out
+        return in_numpy(np.tanh, x)
     return torch.tanh(x)
 
 
@@ -210,29 +208,34 @@ def elu(x: torch.Tensor) -> torch.Tensor:
     in parallel and NumPy's would not; with autograd, under ``torch.compile``, inside vmap and on
     CUDA, torch's own."""
     if NUMPY_EXPM1 and numpy_route(x) and torch.get_num_threads() == 1:
-        out = torch.empty_like(x)
-        numpy_elu(x.numpy(), out=out.numpy())
-        return out
+        return in_numpy(numpy_elu, x)
     return F.elu(x)
 
 
 def numpy_elu(a: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-    """ELU (alpha 1) in NumPy: max(a, min(expm1 a, 0)), which is a for a > 0 (where expm1 a > a) and
-    expm1 a for a <= 0 (where 0 >= expm1 a >= a): one transcendental pass and two cheap ones, into
-    ``out`` if given. NaN stays NaN, +-inf go to +inf and -1 as in ``F.elu``."""
-    with np.errstate(over="ignore"):  # expm1 a = inf for a > 88.7, where the max takes a
-        out = np.expm1(a, out=out)
-    np.minimum(out, 0, out=out)
+    """ELU (alpha 1) in NumPy: max(expm1(min(a, 0)), a), which is a for a > 0 (expm1 0 = 0) and
+    expm1 a for a <= 0 (where expm1 a >= a): one transcendental pass and two cheap ones, none of
+    which overflows, into ``out`` if given. NaN stays NaN, +-inf go to +inf and -1 as in ``F.elu``."""
+    out = np.minimum(a, 0, out=out)
+    np.expm1(out, out=out)
     return np.maximum(out, a, out=out)
+
+
+def in_numpy(function, x: torch.Tensor) -> torch.Tensor:
+    """``function(a, out=...)`` of a NumPy elementwise function on ``x``'s float32 CPU values, into a
+    new tensor (the ``numpy_route``'s tanh and ELU)."""
+    out = torch.empty_like(x)
+    function(x.numpy(), out=out.numpy())
+    return out
 
 
 def numpy_route(x: torch.Tensor) -> bool:
     """Whether ``tanh`` or ``elu`` of ``x`` may run in NumPy (where ``NUMPY_TANH`` or ``NUMPY_EXPM1``
     says its loop is vectorized): eager float32 on the CPU, outside autograd (``x`` needs no
     gradient: the E-step's and the targets' passes), not traced by ``torch.compile`` nor wrapped by
-    ``torch.func`` (a stacked learner's vmap), contiguous. torch's CPU tanh runs ~7x slower than NumPy's vectorized loop on
-    EPYC4 (1.3M float32 values: 3.8 vs 0.53 ms, benchmarks/README.md), faster than torch's even on two
-    threads, and NumPy's is within 1.4 ulps of the float64 tanh (tests/test_deep_precision.py). The
+    ``torch.func`` (a stacked learner's vmap), contiguous. torch's CPU tanh runs ~7x slower than
+    NumPy's vectorized loop on EPYC4 (1.3M float32 values: 3.8 vs 0.53 ms, benchmarks/README.md),
+    faster than torch's even on two threads, and NumPy's is within 1.4 ulps of the float64 tanh (tests/test_deep_precision.py). The
     actor's ``numpy_forward`` uses the same NumPy tanh."""
     return (
         x.device.type == "cpu" and x.dtype == torch.float32 and not x.requires_grad and x.is_contiguous()
