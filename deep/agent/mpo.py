@@ -77,22 +77,28 @@ def solve_temperature(
     critic, the first update) 20 iterations can stop at a KL residual ~1e-4; warm-started, later
     updates converge well within it.
 
+    Both f and f' come from three sums of one exponential per value: with d = Q - max_i Q (<= 0,
+    taken once) and z = d / eta, e = exp(z), S_k = sum_i e z^k per state,
+        KL_b = S_1 / S_0 - log S_0 + log N,   f'(u) = mean_b Var_w(z) = mean_b [S_2 / S_0 - (S_1 / S_0)^2],
+    the softmax weights w = e / S_0 never formed (S_0 >= 1: the maximum's term is 1).
+
     Args:
         q: (K, N, B) action values; eps_kl: (K,) KL bounds; log_temperature: (K,) warm start.
     Returns:
         (K,) solved log eta, detached.
     """
     q = q.detach()
+    d = q - q.amax(dim=1, keepdim=True)
     lo = torch.full_like(eps_kl, LOG_TEMPERATURE_BOUNDS[0])
     hi = torch.full_like(eps_kl, LOG_TEMPERATURE_BOUNDS[1])
     u = log_temperature.detach().clamp(*LOG_TEMPERATURE_BOUNDS)
     for _ in range(iterations):
-        z = q / u.exp()[:, None, None]
-        log_w = torch.log_softmax(z, dim=1)
-        w = log_w.exp()
-        f = eps_kl - ((w * log_w).sum(dim=1).mean(dim=-1) + math.log(q.shape[1]))
-        centred = z - (w * z).sum(dim=1, keepdim=True)
-        slope = (w * centred.square()).sum(dim=1).mean(dim=-1)  # df/du = mean_b Var_w(z) >= 0
+        z = d / u.exp()[:, None, None]
+        e = z.exp()
+        s0, s1, s2 = e.sum(dim=1), (e * z).sum(dim=1), (e * z.square()).sum(dim=1)
+        mean_z = s1 / s0
+        f = eps_kl - (mean_z - s0.log()).mean(dim=-1) - math.log(q.shape[1])
+        slope = (s2 / s0 - mean_z.square()).mean(dim=-1)  # df/du = mean_b Var_w(z) >= 0
         lo = torch.where(f < 0, u, lo)
         hi = torch.where(f < 0, hi, u)
         newton = u - f / slope.clamp_min(1e-12)
