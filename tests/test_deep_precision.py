@@ -271,7 +271,9 @@ def test_numpy_tanh_follows_numpys_dispatch():
 
 def test_the_rational_tanh_coefficients_are_the_fit_that_scripts_fit_tanh_makes():
     """TANH_P and TANH_Q are what scripts/fit_tanh.py's fit of tanh's relative error returns (so the
-    constants can be re-derived, not only trusted), and its float32 error is within 3.1 ulps."""
+    constants can be re-derived, not only trusted), to below float32's resolution (the fit's last
+    digits follow the CPU's LAPACK path: 2.3e-9 relative apart on Zen 3 and Zen 4), and its float32
+    error is within 3.1 ulps."""
     import importlib.util
     from pathlib import Path
 
@@ -280,8 +282,9 @@ def test_the_rational_tanh_coefficients_are_the_fit_that_scripts_fit_tanh_makes(
     fit_tanh = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(fit_tanh)
     p, q = fit_tanh.fit()
-    np.testing.assert_allclose(p, TANH_P, rtol=1e-9)
-    np.testing.assert_allclose(q, TANH_Q, rtol=1e-9)
+    half_float32_ulp = 2.0**-24
+    np.testing.assert_allclose(p, TANH_P, rtol=half_float32_ulp)
+    np.testing.assert_allclose(q, TANH_Q, rtol=half_float32_ulp)
     assert fit_tanh.CLAMP == TANH_CLAMP and fit_tanh.max_ulps(p, q) <= 3.1
 
 
