@@ -158,7 +158,7 @@ def summarize(out: Path, top: int) -> None:
     last = statistics.mean(rates[-3:])
     print(f"update blocks: {len(rates)}; rates: {', '.join(f'{r:.2f}' for r in rates)}")
     print(f"early median (blocks 2-4) {early:.2f}, last-3 mean {last:.2f}: ratio {last / early:.3f} "
-          f"(issue 17's bound: >= 0.9); all blocks within {max(abs(r / statistics.median(rates) - 1) for r in rates):.1%}"
+          f"(steady if >= 0.9); all blocks within {max(abs(r / statistics.median(rates) - 1) for r in rates):.1%}"
           " of their median")  # fmt: skip
     keys = ("update_s", "collect_s", "between_blocks_s", "gc_s", "minor_faults", "rss_mb", "steal_share", "compiles")
     for r in (rows[1], rows[-1]):
