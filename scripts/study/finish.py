@@ -1,9 +1,10 @@
 """A study's steps after its sweep, by its plan (docs/results.md): the extension rule, then the
-evaluations the plan adds. Run from the study's pinned clone, with its interpreter, so that every
-decision and number is the pinned code's (``deep.studies.report.crpo_tail`` and ``PAST_EARLY_PHASE``, the
-functions ``ramu report`` reads CRPO's phase with):
+evaluations the plan adds. Run the pinned clone's own copy of this script with the clone's interpreter,
+so that every decision and number is the pinned code's (``deep.studies.report.crpo_tail`` and
+``PAST_EARLY_PHASE``, the functions ``ramu report`` reads CRPO's phase with; a clone pinned before
+deep/'s sub-packages has a copy that imports them from their old modules):
 
-    cd /work/study-NAME && .venv/bin/python /work/main/scripts/study/finish.py runs/NAME \\
+    cd /work/study-NAME && .venv/bin/python scripts/study/finish.py runs/NAME \\
         --extension 30000 --cap 390000 [--range 0.5 1.5 --range-out stress]
 
 1. **Extension.** Per task and seed, the runs of every algorithm (one each; their spec.json says
