@@ -554,6 +554,8 @@ def test_a_run_evaluated_otherwise_than_its_study_is_named_not_averaged(tmp_path
     err = capsys.readouterr().err
     assert re.search(r"cartpole_swingup__ramu__seed1: not averaged, evaluated with episodes 1 \(the study's: 2\); "
                      r"grid 3 \(the study's: 21\)", err)  # fmt: skip
+    assert not (tmp_path / "again").exists()
+    assert main([str(tmp_path), "--out", str(tmp_path / "again"), "--allow-missing"]) == 0
     for name in ("summary.md", "analysis.md"):
         assert "cartpole_swingup__ramu__seed1: not averaged" in (tmp_path / "again" / name).read_text()
     assert read_summary(tmp_path / "again" / "summary.csv")["ramu"]["seeds"] == "1"
@@ -615,7 +617,12 @@ def test_the_report_names_failed_unfinished_and_unlisted_runs_and_exits_non_zero
     (a / "runs" / "cartpole_swingup__safe__seed1" / "done.json").unlink()
     (a / "runs" / "cartpole_swingup__safe__seed2" / "done.json").unlink()
     (a / "runs" / "cartpole_swingup__safe__seed2" / "error.json").write_text(json.dumps({"error": "boom\nlast line"}))
+    capsys.readouterr()
     assert main([str(a)]) == 1
+    out, err = capsys.readouterr()
+    assert out == "" and not (a / "report").exists()  # refused before anything was read out or written
+    assert "cartpole_swingup__safe__seed1: unfinished (interrupted)" in err and "nothing was written" in err
+    assert main([str(a), "--allow-missing"]) == 0
     for name in ("summary.md", "analysis.md"):
         text = (a / "report" / name).read_text()
         assert "cartpole_swingup__safe__seed1: unfinished (interrupted)" in text
@@ -625,6 +632,7 @@ def test_the_report_names_failed_unfinished_and_unlisted_runs_and_exits_non_zero
     err = capsys.readouterr().err
     assert "no study.json" in err and "cartpole_swingup__safe__seed1: unfinished" in err
     assert main([str(a), "--out", str(tmp_path / "third"), "--allow-missing"]) == 0
+    assert "not in the summary: cartpole_swingup__safe__seed1: unfinished" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("damage, message", [
@@ -724,7 +732,8 @@ def test_a_report_of_another_evaluation_reads_each_runs_stress_folder(tmp_path):
         run_dir = tmp_path / "sweep" / "runs" / f"{TASK}__{algo}__seed{seed}"
         write_evaluation(run_dir, episodes, folder="stress")
         (run_dir / "stress" / "evaluation.json").write_text(json.dumps(protocol))
-    result = report([tmp_path / "sweep"], out=tmp_path / "stress", with_runs=True, evaluation="stress")
+    result = report([tmp_path / "sweep"], out=tmp_path / "stress", with_runs=True, evaluation="stress",
+                    allow_missing=True)
     safe = next(r for r in result["summary"] if r.variant == "safe")
     assert safe.mean_cost == pytest.approx(400 / 6) and safe.percent_safe == pytest.approx(200 / 3)
     with open(tmp_path / "stress" / "analysis.csv") as f:

@@ -401,7 +401,7 @@ def smoke_then_report(tmp_path, only):
     outcomes = sweep(study, tmp_path, workers=2, only=only, progress=False)
     failed = {o.run_id: o.error for o in outcomes if o.status != "done"}
     assert not failed, failed
-    written = report([tmp_path])
+    written = report([tmp_path], allow_missing=bool(only))  # a subset leaves the study's other runs missing
     assert written["runs"] == len(outcomes)
     ran = {(spec.task, spec.algo) for spec in study.runs() if not only or spec.run_id in only}
     assert {(s.task, s.algo) for s in written["summary"]} == ran

@@ -35,8 +35,9 @@ reports from that copy, so OUT is itself a sweep directory: ``ramu report OUT`` 
 summary. That is how results are committed (docs/results.md).
 
 What it writes over and what it leaves out (docs/deep.md, "The run-directory contract"): OUT is checked
-(check_report_out) and locked; OUT/report.json records the studies, sources and missing runs; every run
-the report lacks (missing_runs) is named in summary.md and analysis.md.
+(check_report_out) and locked; OUT/report.json records the studies, sources and missing runs. A run
+the report would lack (missing_runs) refuses it before anything is written (StudyIncomplete), unless
+allow_missing (``--allow-missing``): then every such run is named in summary.md and analysis.md.
 """
 
 from __future__ import annotations
@@ -1111,13 +1112,24 @@ def check_report_out(out: Path, sweep_dirs: Sequence[Path], with_runs: bool, for
     return [out / name for name in names_out] + sorted(out.glob("*.png"))
 
 
+class StudyIncomplete(Exception):
+    """A report refused because runs of its studies are missing (``lines``: missing_runs' lines)."""
+
+    def __init__(self, lines: Sequence[str]):
+        self.lines = list(lines)
+        super().__init__(f"{len(self.lines)} run(s) of the study are missing")
+
+
 def report(sweep_dirs: Sequence[Path], out: Path | None = None, with_runs: bool = False,
-           force: bool = False, evaluation: str | None = None) -> dict:  # fmt: skip
+           force: bool = False, evaluation: str | None = None, allow_missing: bool = False) -> dict:  # fmt: skip
     """Write the summary (Markdown + CSV) and the figures; returns what was written and skipped.
     ``with_runs``: first copy the runs' small files into ``out`` and report from that copy. ``out`` is
     checked first (check_report_out; ``force`` replaces another study's report, keeping it aside) and
     held locked while the report writes; report.json there records the studies and sources.
-    ``evaluation``: report each run's evaluation in that folder of the run instead of the study's."""
+    ``evaluation``: report each run's evaluation in that folder of the run instead of the study's.
+    Runs of the studies missing (missing_runs) raise StudyIncomplete before anything is written or
+    computed from the others, unless ``allow_missing``: a planned study's partial results are not read
+    by accident."""
     sweep_dirs = [Path(d) for d in sweep_dirs]
     out = Path(out) if out is not None else sweep_dirs[0] / "report"
     results = load_results(sweep_dirs, evaluation)
@@ -1131,6 +1143,8 @@ def report(sweep_dirs: Sequence[Path], out: Path | None = None, with_runs: bool 
     tests = task_tests(results)  # one evaluated perturbation per task: refused before anything is written
     missing = missing_runs(sweep_dirs, evaluation)
     aside = check_report_out(out, sweep_dirs, with_runs, force)
+    if missing and not allow_missing:
+        raise StudyIncomplete(missing)
     with rundir.exclusive([out], "ramu report"):
         rundir.keep_previous(aside, utc(time.time()))
         if with_runs:  # runs already under out/runs stay (and are reported too)
@@ -1182,12 +1196,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="report each run's evaluation in its folder NAME (e.g. stress, from scripts/study/finish.py "
                              "--range) instead of the study's (eval)")  # fmt: skip
     parser.add_argument("--allow-missing", action="store_true",
-                        help="exit 0 although some runs of the study failed or are unfinished (they are listed)")
+                        help="report the finished runs although some runs of the study failed, are unfinished "
+                             "or were evaluated otherwise (they are listed); without it such a report is "
+                             "refused before anything is written")  # fmt: skip
 
 
 def run_command(args: argparse.Namespace) -> int:
     """Handler of ``ramu report``."""
-    result = report(args.sweep_dirs, args.out, with_runs=args.with_runs, force=args.force, evaluation=args.evaluation)
+    try:
+        result = report(args.sweep_dirs, args.out, with_runs=args.with_runs, force=args.force,
+                        evaluation=args.evaluation, allow_missing=args.allow_missing)  # fmt: skip
+    except StudyIncomplete as e:
+        for line in e.lines:
+            print(f"not in the summary: {line}", file=sys.stderr)
+        print(f"ramu report: {e}; nothing was written: --allow-missing reports the others", file=sys.stderr)
+        return 1
     print(summary_markdown(result["summary"]))
     print(f"{result['runs']} finished runs; written to {result['out']}: summary.md, summary.csv, analysis.md, "
           "analysis.csv, comparison.csv, final_policies.md/.csv, " + ", ".join(result["figures"] or ["no figure"]))  # fmt: skip
@@ -1197,10 +1220,6 @@ def run_command(args: argparse.Namespace) -> int:
         print(f"{d['task']}: RAMU against Safe RL, read by the robustness plan (analysis.md): {d['verdict']}")
     for line in result["missing"]:
         print(f"not in the summary: {line}", file=sys.stderr)
-    if result["missing"] and not args.allow_missing:
-        print(f"ramu report: the summary is incomplete ({len(result['missing'])} run(s) missing); --allow-missing "
-              "accepts that", file=sys.stderr)  # fmt: skip
-        return 1
     return 0
 
 
