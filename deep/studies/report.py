@@ -1128,8 +1128,8 @@ def report(sweep_dirs: Sequence[Path], out: Path | None = None, with_runs: bool 
     held locked while the report writes; report.json there records the studies and sources.
     ``evaluation``: report each run's evaluation in that folder of the run instead of the study's.
     Runs of the studies missing (missing_runs) raise StudyIncomplete before anything is written or
-    computed from the others, unless ``allow_missing``: a planned study's partial results are not read
-    by accident."""
+    summarized from the others, unless ``allow_missing``: a planned study's partial results are not
+    read by accident."""
     sweep_dirs = [Path(d) for d in sweep_dirs]
     out = Path(out) if out is not None else sweep_dirs[0] / "report"
     results = load_results(sweep_dirs, evaluation)
@@ -1207,8 +1207,7 @@ def run_command(args: argparse.Namespace) -> int:
         result = report(args.sweep_dirs, args.out, with_runs=args.with_runs, force=args.force,
                         evaluation=args.evaluation, allow_missing=args.allow_missing)  # fmt: skip
     except StudyIncomplete as e:
-        for line in e.lines:
-            print(f"not in the summary: {line}", file=sys.stderr)
+        print_missing(e.lines)
         print(f"ramu report: {e}; nothing was written: --allow-missing reports the others", file=sys.stderr)
         return 1
     print(summary_markdown(result["summary"]))
@@ -1218,9 +1217,14 @@ def run_command(args: argparse.Namespace) -> int:
         print(f"skipped {line}")
     for d in result["direction"]:
         print(f"{d['task']}: RAMU against Safe RL, read by the robustness plan (analysis.md): {d['verdict']}")
-    for line in result["missing"]:
-        print(f"not in the summary: {line}", file=sys.stderr)
+    print_missing(result["missing"])
     return 0
+
+
+def print_missing(lines: Sequence[str]) -> None:
+    """The runs a report lacks (missing_runs' lines), on stderr."""
+    for line in lines:
+        print(f"not in the summary: {line}", file=sys.stderr)
 
 
 def add_subcommands(subparsers) -> None:
